@@ -1,0 +1,256 @@
+"""The rig as a station backend: arm, hand, pad regulator and camera behind ``Backend``.
+
+The controller, the server and the pages are the same for the simulator and the rig; this module
+is the only difference. It turns the controller's ``RobotCommand`` into device calls (a short-lived
+joint-velocity motion re-issued every tick, so a silent loop stops the arm by itself) and reads
+the devices back into one ``RobotState``.
+
+A real rig has no ground truth of what a grasp did, so the world events the trial segmentation
+needs are inferred from the gripper: a grasp (fingers closed on something, or pads switched to
+grip) followed by 3 cm of lift is "lifted"; a release is "landed", in the bin when the TCP is over
+the bin. The object is the detected (or laid-out) object nearest to the grasping frame. The
+experimenter confirms or overrides every outcome on the dashboard.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from riso_control import kinematics
+from riso_control.catalog import ObjectSpec
+from riso_control.drivers.base import Arm, FloatArray, Gripper, ObjectDetector, PressureRegulator
+from riso_control.drivers.rig import CameraConfig
+from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
+from riso_control.sim.world import SceneGeometry
+
+log = logging.getLogger(__name__)
+
+#: How long each velocity motion lasts [s]: a few periods, so a late tick does not stop the arm,
+#: and a dead loop stops it within this time.
+MOTION_HOLD_S = 0.05
+LIFT_M = 0.03
+
+
+@dataclass
+class _Grasp:
+    frame: int
+    object: str
+    start_z_m: float
+    lifted: bool = False
+
+
+@dataclass
+class RigBackend:
+    """Devices composed into a backend. Every device is already connected."""
+
+    arm: Arm
+    gripper: Gripper
+    pressure: PressureRegulator
+    specs: tuple[ObjectSpec, ...]
+    detector: ObjectDetector | None = None
+    dt_s: float = 0.01
+    scene: SceneGeometry = field(default_factory=SceneGeometry)
+    grip_threshold_psi: float = -1.0
+    _objects: list[ObjectView] = field(default_factory=list)
+    _grasp: _Grasp | None = None
+    _last_finger: str = "open"
+    _events: list[WorldEvent] = field(default_factory=list)
+    _state: RobotState | None = None
+    _force_n: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.refresh_objects()
+
+    # --- Backend -------------------------------------------------------------------------------
+    def read_state(self) -> RobotState:
+        arm = self.arm.read_state()
+        hand = self.gripper.read_state()
+        pressure = self.pressure.commanded_psi
+        state = RobotState(
+            t_s=arm.t_s,
+            q_rad=arm.q_rad,
+            dq_radps=arm.dq_radps,
+            gripper_width_m=hand.width_m,
+            grip_force_n=self._force_n if hand.grasped else 0.0,
+            pressure_psi=pressure,
+            wrench_ext=arm.wrench_ext,
+            grasped=hand.grasped,
+        )
+        self._state = state
+        self._infer_events(state, arm.ee_pose)
+        return state
+
+    def send(self, command: RobotCommand) -> None:
+        dq = np.asarray(command.dq_radps, dtype=np.float64)
+        if not np.all(np.isfinite(dq)):
+            self.arm.stop()
+            return
+        if np.any(dq):
+            self.arm.send_joint_velocity(dq, MOTION_HOLD_S)
+        else:
+            self.arm.stop()
+        self.pressure.set_pressure_psi(command.pressure_setpoint_psi)
+        self._force_n = command.grip_force_n
+        if command.finger == "close" and self._last_finger != "close":
+            self.gripper.grasp(0.0, command.grip_force_n)
+            self._last_finger = "close"
+        elif command.finger == "open" and self._last_finger != "open":
+            self.gripper.open()
+            self._last_finger = "open"
+
+    def advance(self) -> list[WorldEvent]:
+        # Time passes by itself on a rig; the loop's clock paces the ticks.
+        events, self._events = self._events, []
+        return events
+
+    def objects(self) -> list[ObjectView]:
+        return list(self._objects)
+
+    def clear_object(self, name: str) -> None:
+        self._objects = [o if o.name != name else _with_status(o, "cleared") for o in self._objects]
+
+    # --- world model ---------------------------------------------------------------------------
+    def refresh_objects(self) -> None:
+        """Ask the camera what is on the table (names matched to the catalog by size)."""
+        if self.detector is None:
+            return
+        by_name = {s.name: s for s in self.specs}
+        views = []
+        for det in self.detector.detect():
+            if det.name is None or det.name not in by_name:
+                continue
+            views.append(
+                ObjectView(
+                    name=det.name,
+                    grasp=by_name[det.name].grasp,
+                    centre_m=det.centre_m,
+                    height_m=det.height_m,
+                    yaw_rad=det.yaw_rad,
+                    status="table",
+                )
+            )
+        self._objects = views
+
+    def set_layout(self, views: list[ObjectView]) -> None:
+        """Use the run's planned layout when there is no camera (the experimenter placed them)."""
+        self._objects = list(views)
+
+    def _nearest(self, point: FloatArray) -> str | None:
+        live = [o for o in self._objects if o.status == "table"]
+        if not live:
+            return None
+        return min(live, key=lambda o: float(np.hypot(*(o.centre_m[:2] - point[:2])))).name
+
+    def _infer_events(self, state: RobotState, ee_pose: FloatArray) -> None:
+        frames = kinematics.grasp_frame_positions(ee_pose, state.gripper_width_m)
+        t = state.t_s
+        gripping_pad = state.pressure_psi < self.grip_threshold_psi
+        holding = state.grasped or gripping_pad
+        if self._grasp is None and holding:
+            frame = 0 if state.grasped else 1
+            name = self._nearest(frames[frame])
+            if name is not None:
+                self._grasp = _Grasp(frame, name, float(frames[frame][2]))
+        elif self._grasp is not None and not holding:
+            g = self._grasp
+            self._grasp = None
+            if g.lifted:
+                tcp = ee_pose[:3, 3]
+                in_bin = self.scene.bin.contains(float(tcp[0]), float(tcp[1]))
+                self._events.append(
+                    WorldEvent(t, "landed", g.object, "", 1, "bin" if in_bin else "table")
+                )
+                self._set_status(g.object, "in_bin" if in_bin else "dropped")
+        if self._grasp is not None and not self._grasp.lifted:
+            g = self._grasp
+            if float(frames[g.frame][2]) - g.start_z_m > LIFT_M:
+                g.lifted = True
+                grasp = "rigid" if g.frame == 0 else "soft_1"
+                self._events.append(WorldEvent(t, "lifted", g.object, grasp))
+                self._set_status(g.object, "held")
+
+    def _set_status(self, name: str, status: str) -> None:
+        self._objects = [o if o.name != name else _with_status(o, status) for o in self._objects]
+
+    def close(self) -> None:
+        for device in (self.arm, self.gripper, self.pressure, self.detector):
+            if device is None:
+                continue
+            try:
+                device.close()
+            except Exception:
+                log.exception("closing %s failed", getattr(device, "name", device))
+
+
+def _with_status(o: ObjectView, status: str) -> ObjectView:
+    return ObjectView(o.name, o.grasp, o.centre_m, o.height_m, o.yaw_rad, status, o.remaining)
+
+
+def _realsense_detector(
+    cfg: CameraConfig, specs: tuple[ObjectSpec, ...], arm: Arm
+) -> ObjectDetector:
+    from riso_control.drivers.realsense import RealSenseCamera, RealSenseDetector
+
+    camera = RealSenseCamera(
+        cfg.serial,
+        width=cfg.width,
+        height=cfg.height,
+        fps=cfg.fps,
+        intrinsics_override=cfg.intrinsics_override,
+    )
+    extrinsic = cfg.extrinsic
+
+    def camera_pose() -> FloatArray:
+        if cfg.mount == "fixed":
+            return extrinsic
+        # On the hand: T_base_cam = T_base_flange · T_flange_cam, at the time of capture.
+        flange: FloatArray = kinematics.forward_kinematics(arm.read_state().q_rad) @ extrinsic
+        return flange
+
+    return RealSenseDetector(camera, camera_pose, specs)
+
+
+def hardware_backend(rig_path: Path | None, specs: tuple[ObjectSpec, ...]) -> RigBackend:
+    """Connect every device ``rig.toml`` names and compose them into a backend.
+
+    Raises:
+        ValueError: no rig file, or the rig lacks the arm, the hand or the pad regulator.
+        DeviceError: a device does not answer (the message names it).
+    """
+    from riso_control.drivers.franka import FrankaArm, FrankaHand
+    from riso_control.drivers.pressure_serial import SerialPressureRegulator
+    from riso_control.drivers.rig import load_rig
+
+    if rig_path is None:
+        raise ValueError("the hardware backend needs --rig rig.toml")
+    rig = load_rig(rig_path)
+    if rig.robot is None or rig.pressure is None:
+        raise ValueError(f"{rig_path}: the hardware backend needs [robot] and [pressure] sections")
+    arm = FrankaArm(
+        rig.robot.host,
+        relative_dynamics_factor=rig.robot.relative_dynamics_factor,
+        realtime=rig.robot.realtime,
+    )
+    hand = FrankaHand(rig.robot.host)
+    pressure = SerialPressureRegulator(
+        rig.pressure.port,
+        rig.pressure.calibration,
+        baud=rig.pressure.baud,
+        max_rate_hz=rig.pressure.max_rate_hz,
+        keepalive_s=rig.pressure.keepalive_s,
+    )
+    detector: ObjectDetector | None = None
+    if rig.camera is not None:
+        detector = _realsense_detector(rig.camera, specs, arm)
+    for device in (arm, hand, pressure, detector):
+        if device is not None:
+            device.connect()
+    backend = RigBackend(arm, hand, pressure, specs, detector)
+    if not math.isfinite(backend.pressure.commanded_psi):
+        raise ValueError("pad regulator reports a non-finite pressure")
+    return backend

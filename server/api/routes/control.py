@@ -1,0 +1,22 @@
+"""The e-stop: latched from any source, cleared only by an explicit reset."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from server.api.deps import Admin, Ctx
+from server.schemas import EstopRequest
+
+router = APIRouter(prefix="/estop", tags=["safety"], dependencies=[Admin])
+
+
+@router.post("")
+def estop(body: EstopRequest, ctx: Ctx) -> dict[str, bool]:
+    ctx.loop.estop(body.source)
+    return {"estop": True}
+
+
+@router.post("/reset")
+def reset_estop(ctx: Ctx) -> dict[str, bool]:
+    ctx.loop.reset_estop("dashboard")
+    return {"estop": False}

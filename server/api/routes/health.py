@@ -1,0 +1,12 @@
+"""GET /api/health: the only route without a token."""
+
+from fastapi import APIRouter
+
+from server.schemas import Health
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/health")
+def health() -> Health:
+    return Health()

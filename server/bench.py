@@ -1,0 +1,150 @@
+"""``riso bench``: every performance figure the issues name, one per line, ``name: value unit``.
+
+Groups run in order and each prints as it finishes; ``--only NAME`` runs the group that makes
+NAME and prints just that line. Figures are medians (or p99 where the name says so) measured on
+this machine as it is: run them on a quiet machine for figures to compare.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from riso_control.bench import Figure, bench_intent, bench_sim_contact, bench_tick
+
+log = logging.getLogger(__name__)
+
+POSTGRES_URL = os.environ.get(
+    "RISO_BENCH_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+
+
+def _sim() -> list[Figure]:
+    """``Simulator.step`` alone during a simulated participant's whole Shared run (15 objects).
+
+    A study-like mix of free motion and contact; the worst case (constant contact) follows.
+    """
+    from riso_control.records import WorldEvent
+    from riso_control.sim import world
+    from studies.protocol import load_protocol
+    from studies.runner import participant_skill, run_seed, simulate_run
+
+    spent = [0.0, 0]
+    original = world.Simulator.step
+
+    def timed_step(self: world.Simulator) -> list[WorldEvent]:
+        t0 = time.perf_counter()
+        events = original(self)
+        spent[0] += time.perf_counter() - t0
+        spent[1] += 1
+        return events
+
+    world.Simulator.step = timed_step  # type: ignore[method-assign]
+    try:
+        simulate_run(load_protocol(), "shared", participant_skill(1, 0), run_seed(1, 0, "shared"))
+    finally:
+        world.Simulator.step = original  # type: ignore[method-assign]
+    factor = spent[1] * 0.01 / spent[0]
+    return [Figure("sim_realtime_factor", factor, "x"), *bench_sim_contact()]
+
+
+def _study() -> list[Figure]:
+    from studies.runner import simulate_study
+
+    t0 = time.perf_counter()
+    _, runs = simulate_study(10, 1)
+    wall = time.perf_counter() - t0
+    sim_s = sum(r.sim_time_s for r in runs)
+    return [
+        Figure("study_10_s", wall, "s"),
+        Figure("study_10_realtime_factor", sim_s / wall, "x"),
+        Figure("study_10_ticks", float(sum(r.ticks for r in runs)), "ticks"),
+    ]
+
+
+def _db() -> list[Figure]:
+    from server.bench_db import bench_sample_writes
+
+    figures = []
+    with tempfile.TemporaryDirectory() as tmp:
+        sqlite_url = f"sqlite:///{Path(tmp) / 'bench.sqlite3'}"
+        figures.append(Figure("sqlite_samples_per_s", bench_sample_writes(sqlite_url), "samples/s"))
+    figures.append(Figure("postgres_samples_per_s", bench_sample_writes(POSTGRES_URL), "samples/s"))
+    return figures
+
+
+def _export() -> list[Figure]:
+    from server.bench_db import bench_export
+
+    with tempfile.TemporaryDirectory() as tmp:
+        seconds, peak_mb = bench_export(f"sqlite:///{Path(tmp) / 'export.sqlite3'}")
+    return [
+        Figure("export_1m_samples_s", seconds, "s"),
+        Figure("export_1m_samples_peak_mb", peak_mb, "MB"),
+    ]
+
+
+def _loop() -> list[Figure]:
+    from server.bench_loop import bench_loop
+
+    r = bench_loop()
+    return [
+        Figure("loop_p99_dev_ms", r["loop_p99_dev_ms"], "ms"),
+        Figure("loop_overruns_per_min", r["loop_overruns_per_min"], "1/min"),
+        Figure("input_latency_p99_ms", r["input_latency_p99_ms"], "ms"),
+        Figure("input_latency_median_ms", r["input_latency_median_ms"], "ms"),
+        Figure("loop_p99_dev_load_ms", r["loop_p99_dev_load_ms"], "ms"),
+    ]
+
+
+def _viewer() -> list[Figure]:
+    from server.bench_viewer import loop_p99_dev_viewer_ms, viser_fps
+
+    return [
+        Figure("viser_fps", viser_fps(), "frames/s"),
+        Figure("loop_p99_dev_viewer_ms", loop_p99_dev_viewer_ms(), "ms"),
+    ]
+
+
+#: (group, the names it makes, the function). Order: fast and pure first.
+GROUPS: list[tuple[str, tuple[str, ...], Callable[[], list[Figure]]]] = [
+    ("intent", ("intent_15x3_us", "intent_500x3_us", "intent_loop_ratio_15x3",
+                "intent_loop_ratio_500x3"), bench_intent),
+    ("tick", ("tick_15_us",), bench_tick),
+    ("sim", ("sim_realtime_factor", "sim_contact_realtime_factor"), _sim),
+    ("study", ("study_10_s", "study_10_realtime_factor", "study_10_ticks"), _study),
+    ("db", ("sqlite_samples_per_s", "postgres_samples_per_s"), _db),
+    ("export", ("export_1m_samples_s", "export_1m_samples_peak_mb"), _export),
+    ("loop", ("loop_p99_dev_ms", "loop_overruns_per_min", "input_latency_p99_ms",
+              "input_latency_median_ms", "loop_p99_dev_load_ms"), _loop),
+    ("viewer", ("viser_fps", "loop_p99_dev_viewer_ms"), _viewer),
+]  # fmt: skip
+
+
+def run_benchmarks(only: str | None = None) -> int:
+    """Print the figures; exit code 2 for an unknown ``--only`` name, 1 if a group failed."""
+    names = {name for _, group_names, _ in GROUPS for name in group_names}
+    if only is not None and only not in names and only not in {g for g, _, _ in GROUPS}:
+        print(f"riso bench: unknown benchmark {only!r}; known: {sorted(names)}", file=sys.stderr)
+        return 2
+    failed = False
+    for group, group_names, fn in GROUPS:
+        if only is not None and only != group and only not in group_names:
+            continue
+        try:
+            figures = fn()
+        except Exception as exc:
+            # One missing piece (say, no PostgreSQL) must not hide the other figures.
+            log.exception("benchmark group %s failed", group)
+            print(f"# {group}: failed: {exc}", flush=True)
+            failed = True
+            continue
+        for figure in figures:
+            if only is None or only in (group, figure.name):
+                print(figure.line(), flush=True)
+    return 1 if failed else 0

@@ -1,0 +1,159 @@
+"""Run lifecycle: start a run on the control loop, finish it, or pilot it with a simulated operator.
+
+The simulated path builds the same ``Station`` the loop would and records through the same
+``RunRecorder``, but steps on the simulator's clock as fast as the machine allows.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from riso_control.controller import Controller
+from riso_control.station import SimBackend, Station
+from server import crud, models
+from server.context import ServerContext, layout_from_json
+from server.models import utcnow
+from server.recording import RunRecorder, run_metrics_from_samples
+from studies.participants import SimulatedOperator, draw_skill
+
+log = logging.getLogger(__name__)
+
+
+def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
+    """Load the run into the control loop and start recording it."""
+    if run.status not in ("ready", "interrupted"):
+        raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can start")
+    active = ctx.loop.active_run_id
+    if active is not None and ctx.loop.active_status == "running" and active != run.id:
+        raise crud.Conflict(f"run {active} is running on the robot; finish it first")
+    study = run.participant.study
+    protocol = ctx.protocol(study.protocol)
+    config = protocol.controller_config(run.condition)
+    backend = ctx.make_backend(protocol, layout_from_json(run.layout))
+    first_trial = int(
+        session.scalar(
+            sa.select(sa.func.coalesce(sa.func.max(models.Trial.index) + 1, 0)).where(
+                models.Trial.run_id == run.id
+            )
+        )
+        or 0
+    )
+    run_id = run.id
+    first_tick = int(
+        session.scalar(
+            sa.select(sa.func.coalesce(sa.func.max(models.Sample.tick) + 1, 0)).where(
+                models.Sample.run_id == run_id
+            )
+        )
+        or 0
+    )
+
+    def load() -> None:
+        ctx.loop.load(run_id, backend, config, protocol.trial_timeout_s)
+
+        def factory(t0_s: float) -> RunRecorder:
+            rec = RunRecorder(run_id, ctx.writer, ctx.db, t0_s=t0_s, first_trial_index=first_trial)
+            rec.tick_index = first_tick
+            return rec
+
+        ctx.loop.begin_recording(factory)
+
+    # End the read transaction before the loop starts recording: on SQLite a transaction that
+    # read before the sample writer committed cannot write afterwards ("database is locked").
+    session.commit()
+    ctx.loop.call(load)
+    run.status = "running"
+    if run.started_at is None:
+        run.started_at = utcnow()
+    session.add(models.Event(run_id=run.id, kind="run_start", data={"condition": run.condition}))
+    session.commit()
+
+
+def _finalise(ctx: ServerContext, session: Session, run: models.Run, *, status: str) -> None:
+    # Everything the run wrote must be durable before its metrics are computed from it.
+    ctx.writer.flush(30.0)
+    ctx.db.flush(30.0)
+    # A new transaction, so that the metrics see every sample just flushed (a SQLite transaction
+    # keeps the snapshot of its first read) and the writes below do not fail on a stale snapshot.
+    session.commit()
+    session.expire_all()
+    metrics = run_metrics_from_samples(session, run.id, run.n_objects)
+    run = crud.get_run(session, run_id=run.id)
+    run.status = status
+    run.finished_at = utcnow()
+    run.success = metrics["success"]
+    run.grasp_time_s = metrics["grasp_time_s"]
+    run.grasp_distance_m = metrics["grasp_distance_m"]
+    run.input_time_s = metrics["input_time_s"]
+    session.add(models.Event(run_id=run.id, kind="run_end", data={"status": status}))
+    session.commit()
+
+
+def finish_run(
+    ctx: ServerContext, session: Session, run: models.Run, *, abort: bool = False
+) -> None:
+    if run.status != "running":
+        raise crud.Conflict(f"run {run.id} is {run.status}, not running")
+    if ctx.loop.active_run_id == run.id:
+        ctx.loop.call(lambda: ctx.loop.end_recording("run_aborted" if abort else "run_finished"))
+    _finalise(ctx, session, run, status="aborted" if abort else "finished")
+
+
+def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
+    """A simulated operator performs the whole run, recorded like a real one."""
+    if ctx.settings.backend != "sim":
+        raise crud.Conflict("simulated runs need the sim backend")
+    if run.status != "ready":
+        raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can be simulated")
+    study = run.participant.study
+    protocol = ctx.protocol(study.protocol)
+    backend = ctx.make_backend(protocol, layout_from_json(run.layout))
+    assert isinstance(backend, SimBackend)
+    station = Station(
+        backend,
+        Controller(protocol.controller_config(run.condition)),
+        trial_timeout_s=protocol.trial_timeout_s,
+    )
+    # The participant's skill follows from the participant, so both of their runs share it.
+    skill = draw_skill(np.random.default_rng([run.participant.study_id, run.participant.position]))
+    operator = SimulatedOperator(
+        skill, {o.name: o.grasp for o in protocol.objects}, np.random.default_rng(run.seed)
+    )
+    run.status = "running"
+    run.simulated = True
+    run.started_at = utcnow()
+    session.add(models.Event(run_id=run.id, kind="run_start", data={"simulated": True}))
+    session.commit()
+    recorder = RunRecorder(run.id, ctx.writer, ctx.db, t0_s=station.state.t_s)
+    limit_s = protocol.trial_timeout_s * (len(protocol.objects) + 2)
+    sim = backend.sim
+    dt_s = sim.config.dt_s
+    started = datetime.now()
+    while not operator.done and sim.t_s < limit_s:
+        tick = station.tick(operator.act(station))
+        recorder.record(tick, dt_s)
+        if recorder.tick_index % 2000 == 0:
+            # Let the writer keep up: the simulated run is far faster than real time.
+            _backpressure(ctx)
+    if station.segmenter.current is not None:
+        station.give_up("run_ended")
+        # One more tick reports the ended trial through the recorder, like any other.
+        recorder.record(station.tick(None), dt_s)
+    log.info(
+        "simulated run %d: %.0f s of robot time in %.1f s",
+        run.id,
+        sim.t_s,
+        (datetime.now() - started).total_seconds(),
+    )
+    _finalise(ctx, session, run, status="finished")
+
+
+def _backpressure(ctx: ServerContext) -> None:
+    stats = ctx.writer.stats()
+    if stats.queued > 20_000:
+        ctx.writer.flush(30.0)

@@ -1,0 +1,194 @@
+"""The control loop on an injected clock: watchdog, overruns, input latency, failing ticks."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
+from riso_control.sim.world import Simulator, random_layout
+from riso_control.station import SimBackend
+from server.context import idle_station
+from server.db import make_engine, make_session_factory, upgrade_to_head
+from server.loop import ControlLoop
+from server.recording import DbWorker, RunRecorder
+from server.sample_writer import SampleWriter
+from studies.protocol import load_protocol
+from tests.server.helpers import add_study_tree
+
+pytestmark = pytest.mark.timeout(60)
+
+PERIOD_S = 0.01
+TIMEOUT_S = 0.25
+FORWARD = GamepadSnapshot((0.0, -1.0, 0.0, 0.0), (0.0,) * N_BUTTONS)
+
+
+class FakeClock:
+    """Monotonic time that only moves when told to (or when the loop sleeps)."""
+
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+    def sleep(self, dt_s: float) -> None:
+        self.now_s += max(dt_s, 0.0)
+        time.sleep(0)  # let other threads run, as a real sleep would
+
+
+@dataclass
+class LoopRig:
+    loop: ControlLoop
+    clock: FakeClock
+    run_id: int
+    writer: SampleWriter
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[LoopRig]:
+    """A loop on the fake clock with a human-condition run loaded and recording."""
+    engine = make_engine(f"sqlite:///{tmp_path / 'loop.sqlite3'}")
+    upgrade_to_head(engine)
+    sessions = make_session_factory(engine)
+    with sessions.begin() as session:
+        run_id = add_study_tree(session).runs[0].id
+    writer, db = SampleWriter(engine), DbWorker(sessions)
+    protocol = load_protocol("riso-2023")
+    specs = protocol.catalog()
+    backend = SimBackend(Simulator(specs, random_layout(specs, 3)))
+    clock = FakeClock()
+    loop = ControlLoop(
+        # The idle station is replaced by the run's at load.
+        idle_station(protocol),
+        writer=writer,
+        db=db,
+        rate_hz=1.0 / PERIOD_S,
+        input_timeout_s=TIMEOUT_S,
+        clock=clock,
+        sleep=clock.sleep,
+    )
+    loop.load(run_id, backend, protocol.controller_config("human"), protocol.trial_timeout_s)
+    loop.begin_recording(lambda t0_s: RunRecorder(run_id, writer, db, t0_s=t0_s))
+    loop.set_console(connected=True, visible=True, gamepad=True)
+    try:
+        yield LoopRig(loop, clock, run_id, writer)
+    finally:
+        loop.stop()
+        db.close()
+        writer.close()
+        engine.dispose()
+
+
+def _tick(rig: LoopRig) -> Any:
+    rig.clock.now_s += PERIOD_S
+    return rig.loop.step(rig.clock())
+
+
+def test_fresh_input_drives_and_stale_input_is_zeroed_by_the_watchdog(rig: LoopRig) -> None:
+    rig.loop.submit_input(rig.run_id, FORWARD, seq=1)
+    arrived_s = rig.clock()
+    tick = _tick(rig)
+    assert tick.record.a[0] > 0.1 and tick.record.input_active
+    assert rig.loop.view.input_fresh and rig.loop.view.seq == 1
+    # Still driving just inside the timeout, though no new snapshot came...
+    while rig.clock() + PERIOD_S - arrived_s <= TIMEOUT_S - 1e-9:
+        tick = _tick(rig)
+        assert tick.record.a[0] > 0.1
+    # ...and stopped once the snapshot is older than the timeout.
+    tick = _tick(rig)
+    assert rig.clock() - arrived_s > TIMEOUT_S
+    assert list(tick.record.a) == [0.0, 0.0, 0.0]
+    assert not tick.record.input_active
+    assert not rig.loop.view.input_fresh
+    ee = tick.record.ee_m.copy()
+    for _ in range(10):
+        tick = _tick(rig)
+    assert tick.record.ee_m == pytest.approx(ee, abs=1e-6)
+
+
+def test_a_console_that_goes_away_stops_the_arm_at_the_next_tick(rig: LoopRig) -> None:
+    rig.loop.submit_input(rig.run_id, FORWARD, seq=1)
+    assert _tick(rig).record.a[0] > 0.1
+    rig.loop.set_console(visible=False)
+    assert list(_tick(rig).record.a) == [0.0, 0.0, 0.0]
+    rig.loop.set_console(visible=True, connected=False)
+    assert list(_tick(rig).record.a) == [0.0, 0.0, 0.0]
+
+
+def test_input_for_another_run_is_ignored(rig: LoopRig) -> None:
+    rig.loop.submit_input(rig.run_id + 1, FORWARD, seq=1)
+    assert list(_tick(rig).record.a) == [0.0, 0.0, 0.0]
+
+
+def test_input_latency_is_recorded_once_per_snapshot(rig: LoopRig) -> None:
+    rig.clock.now_s += 0.003
+    rig.loop.submit_input(rig.run_id, FORWARD, seq=7)
+    rig.clock.now_s += 0.007
+    rig.loop.step(rig.clock())
+    _tick(rig)  # the same snapshot again: no second latency
+    rig.clock.now_s += 0.002
+    rig.loop.submit_input(rig.run_id, FORWARD, seq=8)
+    rig.clock.now_s += 0.008
+    rig.loop.step(rig.clock())
+    assert list(rig.loop.stats.latencies_s) == pytest.approx([0.007, 0.008])
+    assert rig.loop.view.seq == 8
+
+
+def _run_until(rig: LoopRig, ticks: int) -> None:
+    rig.loop.start()
+    deadline = time.monotonic() + 20.0
+    while rig.loop.stats.ticks < ticks:
+        assert rig.loop.running, "the loop thread died"
+        assert time.monotonic() < deadline, "the loop did not reach the tick count"
+        time.sleep(0.001)
+    rig.loop.stop()
+
+
+def test_overruns_are_counted_and_missed_slots_skipped(rig: LoopRig) -> None:
+    starts: list[float] = []
+    step = rig.loop.step
+
+    def slow_step(now: float) -> Any:
+        starts.append(now)
+        if len(starts) in (10, 20):
+            # These ticks take 2.5 periods: the next tick starts 1.5 periods late.
+            rig.clock.now_s += 2.5 * PERIOD_S
+        return step(now)
+
+    rig.loop.step = slow_step  # type: ignore[method-assign]
+    _run_until(rig, 40)
+    assert rig.loop.stats.overruns == 2
+    deviations = list(rig.loop.stats.deviations_s)
+    assert max(deviations) == pytest.approx(1.5 * PERIOD_S)
+    assert sum(d > PERIOD_S for d in deviations) == 2
+    # On time everywhere else (the fake clock wakes exactly when asked).
+    assert sorted(deviations)[-3] == pytest.approx(0.0, abs=1e-9)
+    # No burst of catch-up ticks after a late one: starts stay a period apart.
+    gaps = [b - a for a, b in zip(starts, starts[1:], strict=False)]
+    assert min(gaps) == pytest.approx(PERIOD_S)
+
+
+def test_a_tick_that_raises_does_not_stop_the_loop(rig: LoopRig) -> None:
+    station_tick = rig.loop.station.tick
+    calls = {"n": 0}
+
+    def flaky_tick(snapshot: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("simulated driver fault")
+        return station_tick(snapshot)
+
+    rig.loop.station.tick = flaky_tick  # type: ignore[method-assign]
+    _run_until(rig, 30)
+    assert calls["n"] >= 31  # it kept ticking after the fault
+    # A failed tick holds the arm: the e-stop latches until someone resets it.
+    assert rig.loop.station.controller.estop
+    assert rig.loop.view.tick is not None and rig.loop.view.tick.record.estop
+    rig.loop.submit_input(rig.run_id, FORWARD, seq=1)
+    assert list(_tick(rig).record.a) == [0.0, 0.0, 0.0]

@@ -1,0 +1,253 @@
+"""The operator WebSocket with a real client against the app served by uvicorn (CONTRACTS.md §4).
+
+The server is the whole thing (``build_context``, the 100 Hz loop on its thread, recording on);
+the client is the ``websockets`` library speaking to it over TCP, as the browser console does.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+from server.app import create_app
+from server.bench_loop import gamepad_frame, serve_in_thread
+from server.context import ServerContext
+from tests.server.api_fixtures import AUTH, server_context
+
+pytestmark = pytest.mark.timeout(120)
+
+FORWARD = [0.0, -1.0, 0.0, 0.0]
+NEUTRAL = [0.0, 0.0, 0.0, 0.0]
+_seq = itertools.count(1)
+
+
+@dataclass
+class Served:
+    ctx: ServerContext
+    app: Any
+    api: httpx.Client
+    ws_base: str
+    run: dict[str, Any]
+
+    def ws_url(self, token: str) -> str:
+        return f"{self.ws_base}/ws/operator?token={token}"
+
+
+@dataclass
+class Operator:
+    """A connected console: reads every message on a thread, sends snapshots when asked."""
+
+    ws: ClientConnection
+    states: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
+    others: list[dict[str, Any]] = field(default_factory=list)
+    last_seq: int = -1
+
+    def __post_init__(self) -> None:
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for message in self.ws:
+                data = json.loads(message)
+                if data["type"] == "state":
+                    self.states.append((time.monotonic(), data))
+                else:
+                    self.others.append(data)
+        except Exception:
+            return
+
+    def hold(self, axes: list[float], seconds: float, hz: float = 60.0) -> float:
+        """Sends the same stick for ``seconds`` at ``hz``; returns when the last one went out."""
+        end = time.monotonic() + seconds
+        last = time.monotonic()
+        while time.monotonic() < end:
+            self.last_seq = next(_seq)
+            self.ws.send(gamepad_frame(self.last_seq, axes))
+            last = time.monotonic()
+            time.sleep(1.0 / hz)
+        return last
+
+    def latest(self) -> dict[str, Any]:
+        wait_until(lambda: bool(self.states), "a state message")
+        return self.states[-1][1]
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(2.0)
+
+
+def wait_until(predicate: Any, what: str, timeout_s: float = 2.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.005)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """A served server with a started human-condition run."""
+    with server_context("sqlite", Path(tmp_path_factory.mktemp("ws"))) as ctx:
+        app = create_app(ctx.settings, context=ctx)
+        with serve_in_thread(app) as base_url, httpx.Client(
+            base_url=base_url, headers=AUTH, timeout=30.0
+        ) as api:  # fmt: skip
+            study = api.post("/api/studies", json={"name": "ws"}).json()
+            api.post(f"/api/studies/{study['id']}/participants", json={"code": "P01"})
+            p2 = api.post(f"/api/studies/{study['id']}/participants", json={"code": "P02"}).json()
+            assert p2["condition_order"][0] == "human"
+            run = api.post(f"/api/participants/{p2['id']}/runs", json={"condition": "human"})
+            assert run.status_code == 201, run.text
+            started = api.post(f"/api/runs/{run.json()['id']}/start")
+            assert started.status_code == 200, started.text
+            assert started.json()["status"] == "running"
+            yield Served(ctx, app, api, base_url.replace("http", "ws"), run.json())
+
+
+@pytest.fixture
+def operator(served: Served) -> Iterator[Operator]:
+    op = Operator(connect(served.ws_url(served.run["operator_token"]), open_timeout=5))
+    try:
+        yield op
+    finally:
+        op.close()
+        # The next test starts from an arm at rest.
+        wait_until(lambda: not any(served.ctx.loop.view.tick.record.a), "the arm to stop")
+
+
+def test_an_invalid_token_is_refused(served: Served) -> None:
+    for token in ("not-a-token", "", "x" * 500):
+        with pytest.raises(InvalidStatus):
+            connect(served.ws_url(token), open_timeout=5)
+    # The app closes such a socket with 4401 before accepting it.
+    with pytest.raises(WebSocketDisconnect) as refused:
+        with TestClient(served.app).websocket_connect("/ws/operator?token=not-a-token"):
+            pass
+    assert refused.value.code == 4401
+
+
+def test_a_stick_held_forward_moves_the_end_effector_forward(
+    served: Served, operator: Operator
+) -> None:
+    start = operator.latest()
+    assert start["run_status"] == "running" and start["mode"] == "human"
+    n0 = len(operator.states)
+    t0 = time.monotonic()
+    operator.hold(FORWARD, 1.0)
+    elapsed = time.monotonic() - t0
+    wait_until(lambda: operator.latest()["seq"] == operator.last_seq, "the last input applied")
+    end = operator.latest()
+    dx, dy, dz = (e - s for e, s in zip(end["ee"], start["ee"], strict=True))
+    assert dx > 0.05, (start["ee"], end["ee"])
+    assert abs(dy) < 0.01 and abs(dz) < 0.01
+    assert end["velocity"][0] > 0.05
+    # State messages kept coming at the contract's rate or faster while the operator drove.
+    rate_hz = (len(operator.states) - n0) / elapsed
+    assert rate_hz >= 30.0, rate_hz
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(operator.states[n0:])]
+    assert max(gaps) < 0.2
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        "not json",
+        "[1, 2, 3]",
+        json.dumps({"type": "gamepad", "seq": 1, "t_ms": 0.0, "axes": [0, -1], "buttons": []}),
+        json.dumps(
+            {
+                "type": "gamepad",
+                "seq": 1,
+                "t_ms": 0.0,
+                "axes": [0, -2.0, 0, 0],
+                "buttons": [0.0] * 17,
+            }
+        ),  # fmt: skip
+        json.dumps(
+            {"type": "gamepad", "seq": "x", "t_ms": 0.0, "axes": FORWARD, "buttons": [0.0] * 17}
+        ),  # fmt: skip
+        json.dumps(
+            {
+                "type": "gamepad",
+                "seq": 1,
+                "t_ms": 0.0,
+                "axes": FORWARD,
+                "buttons": [0.0] * 17,
+                "extra": 1,
+            }
+        ),  # fmt: skip
+        json.dumps({"type": "teleport", "ee": [1, 1, 1]}),
+        "x" * 5000,
+    ],
+    ids=["text", "array", "counts", "range", "seq", "extra", "type", "huge"],
+)
+def test_a_malformed_frame_gets_an_error_and_changes_nothing(
+    operator: Operator, frame: str
+) -> None:
+    before = operator.latest()
+    operator.ws.send(frame)
+    wait_until(lambda: bool(operator.others), "the error reply")
+    assert operator.others[0]["type"] == "error"
+    assert isinstance(operator.others[0]["detail"], str) and operator.others[0]["detail"]
+    time.sleep(0.3)
+    after = operator.latest()
+    assert after["seq"] == before["seq"]
+    assert after["velocity"] == [0.0, 0.0, 0.0]
+    assert after["ee"] == pytest.approx(before["ee"], abs=1e-3)
+    assert after["estop"] is False
+
+
+def test_the_arm_stops_within_250_ms_of_the_socket_closing(
+    served: Served, operator: Operator
+) -> None:
+    last_input_s = operator.hold(FORWARD, 0.5)
+    operator.ws.close()
+    stopped_s = None
+    while time.monotonic() - last_input_s < 1.0:
+        state = served.api.get(f"/api/runs/{served.run['id']}/state").json()
+        if state["velocity"] == [0.0, 0.0, 0.0]:
+            stopped_s = time.monotonic()
+            break
+        time.sleep(0.005)
+    assert stopped_s is not None, "the arm kept moving after the console went away"
+    assert stopped_s - last_input_s <= 0.25
+    assert max(s["velocity"][0] for _, s in operator.states[-20:]) > 0.05
+
+
+def test_an_estop_frame_latches_the_estop(served: Served, operator: Operator) -> None:
+    operator.ws.send(json.dumps({"type": "estop"}))
+    wait_until(lambda: operator.latest()["estop"], "estop in the state")
+    before = operator.latest()
+    operator.hold(FORWARD, 0.3)
+    time.sleep(0.1)
+    after = operator.latest()
+    assert after["estop"] is True
+    assert after["velocity"] == [0.0, 0.0, 0.0]
+    assert after["ee"] == pytest.approx(before["ee"], abs=1e-3)
+    assert served.api.get("/api/loop").json()["estop"] is True
+    # Latched: only an explicit reset clears it.
+    assert served.api.post("/api/estop/reset").json() == {"estop": False}
+    wait_until(lambda: not operator.latest()["estop"], "the estop reset")
+
+
+def test_the_operator_token_expires_when_the_run_ends(served: Served) -> None:
+    finished = served.api.post(f"/api/runs/{served.run['id']}/finish")
+    assert finished.status_code == 200, finished.text
+    assert finished.json()["status"] == "finished"
+    assert finished.json()["metrics"]["grasp_time_s"] is not None
+    with pytest.raises(InvalidStatus):
+        connect(served.ws_url(served.run["operator_token"]), open_timeout=5)

@@ -1,0 +1,170 @@
+"""Replaying a recorded run: samples written by the real recorder come back as the same states."""
+
+from __future__ import annotations
+
+import secrets
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from riso_control.catalog import by_name
+from riso_control.controller import Controller, TickRecord
+from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
+from riso_control.sim.world import Simulator, random_layout
+from riso_control.station import SimBackend, Station
+from server import models
+from server.context import layout_to_json
+from server.db import make_engine, make_session_factory, upgrade_to_head
+from server.recording import DbWorker, RunRecorder
+from server.sample_writer import SampleWriter
+from server.viewer import finished_run_ids, load_recorded_run, make_viewer
+from server.viewer_scene import build_scene
+from studies.protocol import load_protocol
+from tests.viewer.conftest import free_port
+
+N_TICKS = 300
+
+
+def _record_run(tmp_path: Path) -> tuple[sa.orm.sessionmaker[sa.orm.Session], int,
+                                          list[TickRecord], dict[str, object]]:  # fmt: skip
+    engine = make_engine(f"sqlite:///{tmp_path / 'replay.sqlite3'}")
+    upgrade_to_head(engine)
+    sessions = make_session_factory(engine)
+    protocol = load_protocol("riso-2023")
+    specs = protocol.catalog()
+    layout = random_layout(specs, 3)
+    with sessions.begin() as session:
+        study = models.Study(name="replay", protocol="riso-2023", protocol_spec={})
+        participant = models.Participant(
+            study=study, code="P01", condition_order=["shared"], position=0
+        )
+        run = models.Run(
+            participant=participant, condition="shared", seed=3, layout=layout_to_json(layout),
+            operator_token_hash=secrets.token_hex(32), n_objects=len(specs), status="running",
+        )  # fmt: skip
+        session.add(run)
+        session.flush()
+        run_id = run.id
+    writer = SampleWriter(engine)
+    db = DbWorker(sessions)
+    station = Station(
+        SimBackend(Simulator(specs, layout)), Controller(protocol.controller_config("shared"))
+    )
+    recorder = RunRecorder(run_id, writer, db, t0_s=station.state.t_s)
+    records = []
+    for k in range(N_TICKS):
+        # Forward for a second, then left, then down: every joint sample differs.
+        axes = (0.0, -0.8, 0.0, 0.0) if k < 100 else (-0.8, 0.0, 0.0, 0.0)
+        if k >= 200:
+            axes = (0.0, 0.0, 0.0, 0.8)
+        tick = station.tick(GamepadSnapshot(axes, (0.0,) * N_BUTTONS))
+        recorder.record(tick, 0.01)
+        records.append(tick.record)
+    assert writer.flush(30.0) and db.flush(30.0)
+    t0 = records[0].t_s
+    with sessions.begin() as session:
+        name = layout[0].name
+        # A lift and a landing, as the simulator would report them, to replay a held object.
+        session.add(
+            models.Event(
+                run_id=run_id,
+                t_s=records[150].t_s - t0,
+                kind="lifted",
+                data={"object": name, "grasp": "rigid", "items": 1, "where": ""},
+            )
+        )
+        session.add(
+            models.Event(
+                run_id=run_id,
+                t_s=records[250].t_s - t0,
+                kind="landed",
+                data={"object": name, "grasp": "", "items": 1, "where": "bin"},
+            )
+        )
+        session.get_one(models.Run, run_id).status = "finished"
+    writer.close()
+    db.close()
+    return sessions, run_id, records, {"first": layout[0].name, "specs": specs}
+
+
+def test_replay_states_match_the_recorded_ticks(tmp_path: Path) -> None:
+    sessions, run_id, records, info = _record_run(tmp_path)
+    catalog = by_name(info["specs"])  # type: ignore[arg-type]
+    assert finished_run_ids(sessions) == [run_id]
+    run = load_recorded_run(sessions, run_id, catalog)
+    assert len(run) == N_TICKS
+    for i in (0, 50, 99, 150, 220, N_TICKS - 1):
+        state, rec = run.state_at(i), records[i]
+        assert state.t_s == pytest.approx(rec.t_s - records[0].t_s, abs=1e-9)
+        np.testing.assert_allclose(state.q_rad, rec.q_rad, atol=1e-5)
+        np.testing.assert_allclose(state.a_h, rec.a_h, atol=1e-6)
+        np.testing.assert_allclose(state.a_r, rec.a_r, atol=1e-6)
+        np.testing.assert_allclose(state.a, rec.a, atol=1e-6)
+        np.testing.assert_allclose(state.belief, rec.belief, atol=1e-6)
+        assert state.alpha == pytest.approx(rec.alpha)
+        assert state.gripper_width_m == pytest.approx(rec.gripper_width_m, abs=1e-6)
+    # Before any event the belief's rows are exactly the live objects, in the same order.
+    assert run.state_at(100).objects == records[100].objects
+    # The replay draws the same scene the live view drew for that tick (float32 aside).
+    live = build_scene(records[100], run.objects_at(100), catalog)
+    replayed = build_scene(run.state_at(100), run.objects_at(100), catalog)
+    np.testing.assert_allclose(live.tcp_m, replayed.tcp_m, atol=1e-4)
+    assert replayed.alignment is not None and live.alignment is not None
+    assert (replayed.alignment.object, replayed.alignment.grasp) == (
+        live.alignment.object, live.alignment.grasp)  # fmt: skip
+    np.testing.assert_allclose(
+        [a.vector for a in replayed.arrows], [a.vector for a in live.arrows], atol=1e-6
+    )
+    # The lifted object rides with the hand between the events, then lies in the bin.
+    first = str(info["first"])
+    held_a = next(v for v in run.objects_at(160) if v.name == first)
+    held_b = next(v for v in run.objects_at(240) if v.name == first)
+    assert held_a.status == held_b.status == "held"
+    np.testing.assert_allclose(held_b.centre_m - held_a.centre_m,
+                               records[240].ee_m - records[160].ee_m, atol=1e-4)  # fmt: skip
+    assert next(v for v in run.objects_at(299) if v.name == first).status == "in_bin"
+    assert first not in run.state_at(200).objects
+
+
+def test_viewer_replays_through_its_request_queue(tmp_path: Path) -> None:
+    sessions, run_id, records, info = _record_run(tmp_path)
+    catalog = by_name(info["specs"])  # type: ignore[arg-type]
+    viewer = make_viewer(lambda: None, port=free_port(), catalog=catalog, sessions=sessions,
+                         use_meshes=False)  # fmt: skip
+    try:
+        viewer.request("load", str(run_id))
+        deadline = time.monotonic() + 10.0
+        while viewer._replay is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert viewer._replay is not None
+        viewer.request("seek", records[120].t_s - records[0].t_s)
+        time.sleep(0.3)
+        state, _, status = viewer.current()
+        assert state is not None
+        np.testing.assert_allclose(state.q_rad, records[120].q_rad, atol=1e-5)
+        assert f"run {run_id}" in status
+        viewer.request("speed", "4")
+        viewer.request("play", True)
+        time.sleep(0.5)
+        played = viewer._replay.index
+        assert played > 120 + 100  # ≥ 0.5 s × 4 of the 0.01 s ticks
+        viewer.request("trial", "0")
+        viewer.request("play", False)
+        time.sleep(0.3)
+        assert viewer._replay.index == run_trial_start(viewer)
+        assert viewer.errors == 0
+        viewer.request("live")
+        time.sleep(0.3)
+        assert viewer._replay is None
+    finally:
+        viewer.stop()
+
+
+def run_trial_start(viewer: object) -> int:
+    replay = viewer._replay  # type: ignore[attr-defined]
+    start = replay.run.trial_start_index(0)
+    assert start is not None
+    return int(start)

@@ -1,0 +1,146 @@
+"""Fixtures for the browser tests: a live server on a free port and headless Debian Chromium.
+
+The server is the real app (database, control loop, operator socket) on a temporary SQLite file,
+served by uvicorn in a background thread, so that the pages talk to it exactly as in `riso serve`.
+Chromium is Debian's own binary: nothing is downloaded at test time.
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+
+from server.app import create_app
+from server.config import Settings
+from server.context import build_context
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
+ADMIN_TOKEN = "web-test-admin-token"
+#: Screenshots are kept at the repository root for people (and CI) to look at.
+ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
+
+
+@dataclass
+class LiveServer:
+    """The running server: its base URL, the admin token and an authorised REST client."""
+
+    base_url: str
+    admin_token: str
+    api: httpx.Client
+
+    def new_run(self, *, name: str = "console test") -> dict[str, Any]:
+        """A fresh study, one participant and its first run (status ``ready``, with its token)."""
+        study = self.api.post("/api/studies", json={"name": name, "protocol": "riso-2023"})
+        study.raise_for_status()
+        part = self.api.post(
+            f"/api/studies/{study.json()['id']}/participants", json={"code": "P01"}
+        )
+        part.raise_for_status()
+        condition = part.json()["next_condition"]
+        run = self.api.post(
+            f"/api/participants/{part.json()['id']}/runs", json={"condition": condition}
+        )
+        run.raise_for_status()
+        return dict(run.json())
+
+    def finish(self, run_id: int) -> None:
+        """Finish a running run, retrying once on SQLite's "database is locked".
+
+        ``run_control._finalise`` reads in a transaction begun before it flushes the sample
+        writer, so on SQLite its first write can hit a stale WAL snapshot (SQLITE_BUSY at once,
+        whatever the busy timeout). The second attempt starts a fresh transaction.
+        """
+        for _ in range(3):
+            response = self.api.post(f"/api/runs/{run_id}/finish")
+            if response.status_code < 500:
+                response.raise_for_status()
+                return
+            time.sleep(0.2)
+        response.raise_for_status()
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@pytest.fixture(scope="session")
+def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    data_dir = tmp_path_factory.mktemp("riso-web")
+    settings = Settings(
+        data_dir=data_dir,
+        admin_token=ADMIN_TOKEN,
+        database_url=f"sqlite:///{data_dir / 'riso.sqlite3'}",
+    )
+    ctx = build_context(settings)
+    app = create_app(settings, context=ctx)
+    port = _free_port()
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, name="uvicorn-web-tests", daemon=True)
+    thread.start()
+    base_url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 20.0
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("the test server did not start within 20 s")
+        time.sleep(0.05)
+    api = httpx.Client(
+        base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=120.0
+    )
+    try:
+        yield LiveServer(base_url, ADMIN_TOKEN, api)
+    finally:
+        api.close()
+        server.should_exit = True
+        thread.join(timeout=10.0)
+        ctx.close()
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    if shutil.which(CHROMIUM) is None and not Path(CHROMIUM).exists():
+        pytest.skip(f"Debian's chromium is not installed at {CHROMIUM} (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    with sync_api.sync_playwright() as pw:
+        instance = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield instance
+        finally:
+            instance.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Any]:
+    """A fresh page at 1280×800, the size the screenshots are judged at."""
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    pg = context.new_page()
+    try:
+        yield pg
+    finally:
+        context.close()
+
+
+@pytest.fixture(scope="session")
+def artifacts_dir() -> Path:
+    ARTIFACTS.mkdir(exist_ok=True)
+    return ARTIFACTS

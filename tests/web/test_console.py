@@ -1,0 +1,123 @@
+"""The operator console in headless Chromium: gamepad or keyboard drive the arm; e-stop stops it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.web.conftest import LiveServer
+
+pytestmark = pytest.mark.browser
+
+# A standard-layout pad whose left stick is held fully forward (axis 1 = −1), from page load on.
+FAKE_GAMEPAD = """
+(() => {
+  const buttons = Array.from({length: 17}, () => ({pressed: false, touched: false, value: 0}));
+  const pad = {id: "Fake standard gamepad", index: 0, connected: true, mapping: "standard",
+               axes: [0, -1, 0, 0], buttons, timestamp: 0, vibrationActuator: null};
+  navigator.getGamepads = () => [pad, null, null, null];
+})();
+"""
+
+
+@pytest.fixture
+def run(live_server: LiveServer) -> Iterator[dict[str, Any]]:
+    """A ready run; whatever a test leaves running is finished so that the next can start."""
+    created = live_server.new_run()
+    yield created
+    live_server.api.post("/api/estop/reset")
+    status = live_server.api.get(f"/api/runs/{created['id']}").json()["status"]
+    if status == "running":
+        live_server.finish(created["id"])
+
+
+def _open_console(page: Any, live_server: LiveServer, run: dict[str, Any]) -> None:
+    page.goto(f"{live_server.base_url}/console?token={run['operator_token']}")
+    page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
+
+
+def _start(live_server: LiveServer, run: dict[str, Any], page: Any) -> None:
+    live_server.api.post(f"/api/runs/{run['id']}/start").raise_for_status()
+    page.wait_for_function(
+        "document.getElementById('run-status').textContent === 'run in progress'"
+    )
+
+
+def _ee_x(page: Any) -> float:
+    return float(page.locator("#ee-x").get_attribute("data-value"))
+
+
+def _x_after(page: Any, seconds: float) -> tuple[float, float]:
+    before = _ee_x(page)
+    time.sleep(seconds)
+    return before, _ee_x(page)
+
+
+def test_gamepad_left_stick_forward_moves_the_arm_forward(
+    page: Any, live_server: LiveServer, run: dict[str, Any], artifacts_dir: Path
+) -> None:
+    page.add_init_script(FAKE_GAMEPAD)
+    _open_console(page, live_server, run)
+    assert page.locator("#input-source").text_content() == "input: gamepad"
+    _start(live_server, run, page)
+    page.wait_for_function("document.getElementById('ee-x').dataset.value !== undefined")
+    before, after = _x_after(page, 1.0)
+    assert after > before + 0.02, f"x went from {before} to {after} with the stick forward"
+    page.screenshot(path=str(artifacts_dir / "console.png"))
+
+
+def test_keyboard_w_moves_the_arm_forward(
+    page: Any, live_server: LiveServer, run: dict[str, Any]
+) -> None:
+    _open_console(page, live_server, run)
+    assert page.locator("#input-source").text_content() == "input: keyboard"
+    _start(live_server, run, page)
+    page.wait_for_function("document.getElementById('ee-x').dataset.value !== undefined")
+    idle_before, idle_after = _x_after(page, 0.5)
+    assert abs(idle_after - idle_before) < 0.005, "the arm moved with no key held"
+    page.keyboard.down("w")
+    before, after = _x_after(page, 1.0)
+    page.keyboard.up("w")
+    assert after > before + 0.02, f"x went from {before} to {after} with W held"
+
+
+def test_estop_button_stops_the_arm(
+    page: Any, live_server: LiveServer, run: dict[str, Any]
+) -> None:
+    page.add_init_script(FAKE_GAMEPAD)
+    _open_console(page, live_server, run)
+    _start(live_server, run, page)
+    page.wait_for_function("document.getElementById('ee-x').dataset.value !== undefined")
+    before, moving = _x_after(page, 0.5)
+    assert moving > before + 0.01, "the arm should move before the e-stop"
+    page.get_by_role("button", name="E-STOP").click()
+    page.wait_for_function("document.body.dataset.estop === 'true'")
+    stopped, later = _x_after(page, 0.7)
+    assert abs(later - stopped) < 0.002, f"x kept changing after the e-stop: {stopped} → {later}"
+    assert page.locator("#banner").is_visible()
+    state = live_server.api.get(f"/api/runs/{run['id']}/state").json()
+    assert state["estop"] is True
+
+
+def test_hidden_tab_stops_sending(page: Any, live_server: LiveServer, run: dict[str, Any]) -> None:
+    page.add_init_script(FAKE_GAMEPAD)
+    _open_console(page, live_server, run)
+    _start(live_server, run, page)
+    page.wait_for_function("document.getElementById('ee-x').dataset.value !== undefined")
+    # Chromium cannot hide a headless tab on request: fake the page visibility and its event.
+    page.evaluate(
+        """() => {
+        Object.defineProperty(document, 'hidden', {configurable: true, get: () => true});
+        Object.defineProperty(document, 'visibilityState',
+                              {configurable: true, get: () => 'hidden'});
+        document.dispatchEvent(new Event('visibilitychange'));
+    }"""
+    )
+    page.wait_for_function("document.getElementById('banner').textContent.includes('hidden')")
+    time.sleep(0.4)
+    stopped, later = _x_after(page, 0.7)
+    assert abs(later - stopped) < 0.002, f"x kept changing with the tab hidden: {stopped} → {later}"
