@@ -53,6 +53,11 @@ class ControllerConfig:
     #: Assist only while the operator gives input: the robot never moves on its own, and stops
     #: when the operator lets go of the sticks.
     assist_only_with_input: bool = True
+    #: Once the operator has engaged a grasp (fingers closed on something, or the pads switched
+    #: to grip), reaching is over: the robot stops pulling toward the objects on the table and
+    #: the operator carries the object alone (α = 1) until it is released.
+    assist_while_holding: bool = False
+    grip_threshold_psi: float = -1.0
     forget_rate: float = 0.002
     belief_floor: float = 1e-6
     #: Prior weight of each grasp type (rigid, soft_1, soft_2) for objects of unknown kind.
@@ -215,7 +220,9 @@ class Controller:
                 self.belief = intent.relax_belief(
                     post, self._prior, forget_rate=cfg.forget_rate, floor=cfg.belief_floor
                 )
-        if has_objects and cfg.mode == "shared":
+        holding = state.grasped or self.pressure_setpoint_psi < cfg.grip_threshold_psi
+        assisting = cfg.mode == "shared" and (cfg.assist_while_holding or not holding)
+        if has_objects and assisting:
             displacement = intent.assist_unchecked(
                 self.belief, self._targets, grasp_pos, cfg.assist_mode
             )
@@ -228,7 +235,7 @@ class Controller:
                 a_r *= cap / speed
         else:
             a_r = np.zeros(3)
-        if cfg.mode == "human":
+        if not assisting:
             alpha = 1.0
         elif cfg.arbitration == "confidence" and has_objects:
             alpha = intent.confidence_alpha(self.belief, alpha_max=1.0, alpha_min=cfg.alpha)

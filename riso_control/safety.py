@@ -32,7 +32,7 @@ class SafetyEnvelope:
     max_speed_mps: float = 0.25
     #: Box every grasp frame must stay in [m]: x, y, z (z_min is the table top).
     x_range_m: tuple[float, float] = (0.20, 0.80)
-    y_range_m: tuple[float, float] = (-0.80, 0.42)
+    y_range_m: tuple[float, float] = (-0.80, 0.55)
     z_range_m: tuple[float, float] = (0.0, 0.60)
     #: Upward contact force [N] at which downward motion stops (pads want ≈ 2-5 N of preload).
     max_down_force_n: float = 12.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -9,7 +10,7 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from server.api.routes import (
@@ -70,8 +71,16 @@ def create_app(
         app.mount("/web", StaticFiles(directory=WEB_DIR), name="web")
 
         @app.get("/console", include_in_schema=False)
-        def console() -> FileResponse:
-            return FileResponse(WEB_DIR / "console.html")
+        def console(request: Request) -> HTMLResponse:
+            # The 3D view runs on its own port; tell the page where (viser has no auth of its
+            # own, so it stays on loopback and the URL is no secret).
+            html = (WEB_DIR / "console.html").read_text(encoding="utf-8")
+            viewer = getattr(request.app.state.ctx, "viewer", None)
+            url = getattr(viewer, "url", None)
+            if isinstance(url, str):
+                script = f"<script>window.RISO_VIEWER_URL = {json.dumps(url)};</script>"
+                html = html.replace("</head>", f"{script}\n</head>", 1)
+            return HTMLResponse(html, headers={"Cache-Control": "no-store"})
 
         @app.get("/dashboard", include_in_schema=False)
         def dashboard() -> FileResponse:

@@ -198,8 +198,12 @@ def loop_p99_dev_viewer_ms(duration_s: float = 10.0) -> float:
             backend = ctx.make_backend(protocol, layout)
             config = protocol.controller_config("shared")
 
+            station = Station(
+                backend, Controller(config), trial_timeout_s=protocol.trial_timeout_s
+            )
+
             def load() -> None:
-                ctx.loop.load(run_id, backend, config, protocol.trial_timeout_s)
+                ctx.loop.load(run_id, station)
                 ctx.loop.begin_recording(
                     lambda t0_s: RunRecorder(run_id, ctx.writer, ctx.db, t0_s=t0_s)
                 )

@@ -30,6 +30,7 @@ class Settings(BaseSettings):
         host: Interface the HTTP server binds to.
         port: HTTP port of the console and the API.
         viser_port: Port of the viser 3D view.
+        viser_host: Interface the 3D view binds to (``RISO_VISER_HOST``), loopback by default.
         backend: ``"sim"`` (the simulator, the default) or ``"hardware"`` (the rig).
         rig: Path of the ``rig.toml`` describing the hardware, if any.
         loop_hz: Control loop rate in Hz.
@@ -44,6 +45,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = 8000
     viser_port: int = 8080
+    # The 3D view has no authentication of its own: loopback unless a container needs it
+    # published (and then only to the host's loopback, see docker-compose.yml).
+    viser_host: str = "127.0.0.1"
     backend: Literal["sim", "hardware"] = "sim"
     rig: Path | None = None
     loop_hz: float = Field(default=100.0, gt=0)

@@ -23,6 +23,7 @@ from server.loop import ControlLoop
 from server.recording import DbWorker
 from server.sample_writer import SampleWriter
 from server.security import AdminToken, resolve_admin_token
+from server.spool import FileSpool, SpoolReplayer
 from studies.protocol import Protocol, load_protocol
 
 log = logging.getLogger(__name__)
@@ -49,6 +50,7 @@ class ServerContext:
     admin: AdminToken
     protocols: dict[str, Protocol] = field(default_factory=dict)
     viewer: Any = None
+    replayer: SpoolReplayer | None = None
 
     def protocol(self, name: str) -> Protocol:
         if name not in self.protocols:
@@ -68,6 +70,10 @@ class ServerContext:
 
     def close(self) -> None:
         self.loop.stop()
+        if self.viewer is not None and hasattr(self.viewer, "stop"):
+            self.viewer.stop()
+        if self.replayer is not None:
+            self.replayer.stop()
         self.db.close()
         self.writer.close()
         self.engine.dispose()
@@ -85,7 +91,9 @@ def build_context(settings: Settings, *, start_loop: bool = True) -> ServerConte
     engine = make_engine(url)
     upgrade_to_head(engine)
     sessions = make_session_factory(engine)
-    writer = SampleWriter(engine)
+    spool = FileSpool(settings.data_dir / "spool")
+    writer = SampleWriter(engine, spool=spool)
+    replayer = SpoolReplayer(spool, writer, engine)
     db = DbWorker(sessions)
     admin = resolve_admin_token(env_token=settings.admin_token, data_dir=settings.data_dir)
     protocol = load_protocol("riso-2023")
@@ -99,6 +107,9 @@ def build_context(settings: Settings, *, start_loop: bool = True) -> ServerConte
     ctx = ServerContext(
         settings, engine, sessions, writer, db, loop, admin, {protocol.name: protocol}
     )
+    # Spool files left by an outage (or by a crash during one) are replayed as soon as the
+    # database answers.
+    ctx.replayer = replayer
     _mark_interrupted_runs(ctx)
     if start_loop:
         loop.start()
@@ -113,6 +124,12 @@ def _mark_interrupted_runs(ctx: ServerContext) -> None:
         stale = session.scalars(sa.select(models.Run).where(models.Run.status == "running")).all()
         for run in stale:
             run.status = "interrupted"
+            # A trial cut off by the crash ends as a failure with that reason (it can be coded).
+            for trial in run.trials:
+                if trial.ended_t_s is None:
+                    trial.ended_t_s = trial.started_t_s
+                    trial.auto_success = False
+                    trial.auto_failure_reason = "interrupted"
             session.add(models.Event(run_id=run.id, kind="interrupted", data={"reason": "restart"}))
             log.warning("run %d was running when the server stopped: marked interrupted", run.id)
 

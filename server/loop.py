@@ -20,9 +20,8 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
-from riso_control.controller import Controller, ControllerConfig
 from riso_control.input_mapping import GamepadSnapshot
-from riso_control.station import Backend, Station, StationTick
+from riso_control.station import Station, StationTick
 from server.recording import DbWorker, RunRecorder
 from server.sample_writer import SampleWriter
 
@@ -60,6 +59,8 @@ class LoopView:
     seq: int
     input_fresh: bool
     objects: tuple[Any, ...] = ()
+    #: The trial under way, if any: index, object (once lifted) and start time [s].
+    trial: dict[str, Any] | None = None
 
 
 @dataclass
@@ -132,6 +133,7 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self.listeners: list[Callable[[LoopView], None]] = []
         self._last_overrun_log_s = -1e9
+        self._sockets = 0
 
     # --- thread lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -196,23 +198,34 @@ class ControlLoop:
         """Forget the operator's last snapshot (the console went away; never replay it)."""
         self._input = None
 
-    def set_console(self, *, visible: bool | None = None, gamepad: bool | None = None,
-                    connected: bool | None = None) -> None:  # fmt: skip
+    def set_console(
+        self,
+        *,
+        visible: bool | None = None,
+        gamepad: bool | None = None,
+        connected: bool | None = None,
+    ) -> None:
+        """What the console says about itself. ``connected`` counts sockets: a second tab that
+        closes must not stop the operator who is still connected."""
         if visible is not None:
             self.console.visible = visible
         if gamepad is not None:
             self.console.gamepad_connected = gamepad
+        if connected is True:
+            self._sockets += 1
+        elif connected is False:
+            self._sockets = max(0, self._sockets - 1)
         if connected is not None:
-            self.console.connected = connected
+            self.console.connected = self._sockets > 0
 
     @property
     def view(self) -> LoopView:
         return self._view
 
     # --- run lifecycle (called through ``call``) -----------------------------------------------
-    def load(self, run_id: int, backend: Backend, config: ControllerConfig,
-             trial_timeout_s: float, status: str = "ready") -> None:  # fmt: skip
-        self.station = Station(backend, Controller(config), trial_timeout_s=trial_timeout_s)
+    def load(self, run_id: int, station: Station, status: str = "ready") -> None:
+        """Put a run's station on the loop (built by the caller, off the loop thread)."""
+        self.station = station
         self._active = ActiveRun(run_id, None, status)
         self._input = None
         self._publish(None)
@@ -305,6 +318,15 @@ class ControlLoop:
             if tick is None or tick.events
             else (self._view.objects or tuple(self.station.backend.objects()))
         )
+        current = self.station.segmenter.current
+        trial = None
+        if current is not None and active is not None and active.recorder is not None:
+            rec = active.recorder
+            trial = {
+                "index": current.index + rec.trial_offset,
+                "object": current.object,
+                "started_t_s": current.started_t_s - rec.t0_s,
+            }
         self._view = LoopView(
             tick=tick,
             run_id=active.run_id if active else None,
@@ -312,6 +334,7 @@ class ControlLoop:
             seq=self._applied_seq,
             input_fresh=input_fresh,
             objects=objects,
+            trial=trial,
         )
         for listener in self.listeners:
             listener(self._view)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import ipaddress
 import logging
 import sys
@@ -62,6 +63,10 @@ def serve(
     print(f"  API docs:  {base}/docs", flush=True)
     print(f"  {ctx.admin.describe_source()}", flush=True)
     app = create_app(settings, context=ctx)
+    # Everything built at start-up lives for the whole session: move it out of the collector's
+    # reach, so that no full collection pauses the control loop in the middle of a run.
+    gc.collect()
+    gc.freeze()
     try:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
     finally:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -74,15 +75,18 @@ class DbWorker:
             job = self._queue.get()
             if job is None:
                 return
-            for attempt in range(5):
+            delay_s = 0.1
+            while True:
                 try:
                     with self._sessions.begin() as session:
                         job(session)
                     break
                 except sa.exc.OperationalError:
-                    # The database is away for a moment; trials must not be lost, so retry.
-                    log.warning("database job failed (attempt %d), retrying", attempt + 1)
-                    threading.Event().wait(0.2 * (attempt + 1))
+                    # The database is away: a trial or event must not be lost, so keep trying
+                    # (with backoff) until it is back. Later jobs wait behind this one, in order.
+                    log.warning("database unavailable for a trial/event write; retrying")
+                    time.sleep(delay_s)
+                    delay_s = min(2.0, delay_s * 2)
                 except Exception:
                     self.errors += 1
                     log.exception("database job failed")

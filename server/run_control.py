@@ -53,8 +53,24 @@ def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
         or 0
     )
 
+    # Resuming an interrupted run: the objects already attempted are off the table.
+    attempted = [
+        name
+        for name in session.scalars(
+            sa.select(models.Trial.object).where(
+                models.Trial.run_id == run.id, models.Trial.ended_t_s.is_not(None)
+            )
+        )
+        if name
+    ]
+
+    # Build the station here, not on the loop thread: it takes a few ms the loop cannot spare.
+    for name in attempted:
+        backend.clear_object(name)
+    station = Station(backend, Controller(config), trial_timeout_s=protocol.trial_timeout_s)
+
     def load() -> None:
-        ctx.loop.load(run_id, backend, config, protocol.trial_timeout_s)
+        ctx.loop.load(run_id, station)
 
         def factory(t0_s: float) -> RunRecorder:
             rec = RunRecorder(run_id, ctx.writer, ctx.db, t0_s=t0_s, first_trial_index=first_trial)
@@ -102,6 +118,25 @@ def finish_run(
     if ctx.loop.active_run_id == run.id:
         ctx.loop.call(lambda: ctx.loop.end_recording("run_aborted" if abort else "run_finished"))
     _finalise(ctx, session, run, status="aborted" if abort else "finished")
+
+
+def restart_run(ctx: ServerContext, session: Session, run: models.Run) -> tuple[models.Run, str]:
+    """A fresh run of the same condition for a run that was interrupted or aborted.
+
+    The old run and everything it recorded stay in the database (status unchanged); the new run
+    gets a new layout, seed and operator token.
+    """
+    if run.status not in ("interrupted", "aborted"):
+        raise crud.Conflict(
+            f"run {run.id} is {run.status}; only an interrupted or aborted run restarts"
+        )
+    protocol = ctx.protocol(run.participant.study.protocol)
+    new_run, token = crud.create_run(
+        session, participant=run.participant, condition=run.condition, protocol=protocol, seed=None
+    )
+    session.add(models.Event(run_id=run.id, kind="restarted", data={"new_run": new_run.id}))
+    session.commit()
+    return new_run, token
 
 
 def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:

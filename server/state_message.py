@@ -41,7 +41,7 @@ def state_message(view: LoopView) -> StateMessage:
             objects=objects,
         )
     r = tick.record
-    trial: dict[str, Any] | None = None
+    trial: dict[str, Any] | None = view.trial
     return StateMessage(
         seq=view.seq,
         t_s=_r(r.t_s, 3),

@@ -688,13 +688,14 @@ def make_viewer(
     source: Callable[[], Any],
     *,
     port: int,
+    host: str = "127.0.0.1",
     catalog: Mapping[str, ObjectSpec] | None = None,
     sessions: sessionmaker[Session] | None = None,
     rate_hz: float = 40.0,
     use_meshes: bool = True,
 ) -> Viewer:
     """Start a viser server on 127.0.0.1 (the next free port from ``port``) and its viewer."""
-    server = viser.ViserServer(host="127.0.0.1", port=port, label="RISO 3D view", verbose=False)
+    server = viser.ViserServer(host=host, port=port, label="RISO 3D view", verbose=False)
     viewer = Viewer(
         server,
         source,
@@ -714,7 +715,12 @@ def start_viewer(ctx: Any, settings: Any) -> str:
     logged) is the one the server really got. The viewer is kept on ``ctx.viewer``.
     """
     loop = ctx.loop
-    viewer = make_viewer(lambda: loop.view, port=int(settings.viser_port), sessions=ctx.sessions)
+    viewer = make_viewer(
+        lambda: loop.view,
+        port=int(settings.viser_port),
+        host=settings.viser_host,
+        sessions=ctx.sessions,
+    )
     ctx.viewer = viewer
     if viewer.server.get_port() != int(settings.viser_port):
         log.warning(

@@ -54,6 +54,8 @@ class Skill:
     attempts: int
     #: The smallest push beyond the deadband a person makes to finish a move.
     min_push: float = 0.2
+    #: How long the operator tries to get hold of one object before giving up on it [s].
+    patience_s: float = 45.0
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.__dict__.items()}
@@ -75,6 +77,7 @@ def draw_skill(rng: np.random.Generator) -> Skill:
         cruise_height_m=float(rng.uniform(0.06, 0.12)),
         attempts=int(rng.integers(2, 4)),
         min_push=float(rng.uniform(0.12, 0.3)),
+        patience_s=float(rng.uniform(30.0, 50.0)),
     )
 
 
@@ -129,6 +132,8 @@ class SimulatedOperator:
         self._attempted: set[str] = set()
         self._last_width = 0.0
         self._pressed_close = False
+        self._clearance_z = 0.0
+        self._object_t0 = 0.0
         self.gave_up: list[str] = []
 
     @property
@@ -248,6 +253,14 @@ class SimulatedOperator:
             d = [float(np.hypot(*(obj.centre_m[:2] - pos[k][:2]))) for k in (1, 2)]
             self._frame = 1 if d[0] <= d[1] else 2
         self._perceived = self._perceive(obj)
+        # Parts of the hand reach about 14 cm from the grasp frame (the far pad).
+        near = [
+            o.centre_m[2] + 0.5 * o.height_m
+            for o in remaining
+            if float(np.hypot(*(o.centre_m[:2] - obj.centre_m[:2]))) < 0.14
+        ]
+        self._clearance_z = max(near, default=0.0) + 0.04
+        self._object_t0 = t_s
         width = station.state.gripper_width_m
         needs_open = self._frame == 0 and width < 0.079
         self._enter(Phase.OPEN_FINGERS if needs_open else Phase.APPROACH, t_s)
@@ -257,7 +270,8 @@ class SimulatedOperator:
         assert obj is not None
         top = self._perceived
         target = top.copy()
-        target[2] = top[2] + self.skill.cruise_height_m
+        # Hover above the target, and above anything tall next to it that the hand could hit.
+        target[2] = max(top[2] + self.skill.cruise_height_m, self._clearance_z)
         return target
 
     def _grasp_target(self) -> FloatArray:
@@ -310,6 +324,17 @@ class SimulatedOperator:
                 # The trial ended (delivered, dropped or timed out): on to the next one.
                 self._enter(Phase.SETTLE, t)
                 phase = self.phase
+        if (
+            obj is not None
+            and phase in (Phase.OPEN_FINGERS, Phase.APPROACH, Phase.DESCEND, Phase.SWITCH_ON,
+                          Phase.CLOSE, Phase.SWITCH_OFF)
+            and t - self._object_t0 > self.skill.patience_s
+        ):  # fmt: skip
+            # Not got hold of it in all this time: the operator gives up on this object.
+            self.gave_up.append(obj.name)
+            station.give_up("gave_up", object_name=obj.name)
+            self._enter(Phase.SETTLE, t)
+            phase = self.phase
         if phase is Phase.CHOOSE:
             self._choose(station, pos, t)
         elif phase is Phase.OPEN_FINGERS:
@@ -325,6 +350,9 @@ class SimulatedOperator:
             stick = self._stick_toward(err, dt)
             if np.all(np.abs(err) < 2.5 * self.skill.tolerance_m):
                 self._enter(Phase.DESCEND, t)
+            elif self._stalled(float(frame_pos[2]), t) and float(station.state.wrench_ext[2]) > 2.0:
+                # Resting on something on the way: lift over it.
+                self._clearance_z = float(frame_pos[2]) + 0.05
         elif phase is Phase.DESCEND:
             err = self._grasp_target() - frame_pos
             stick = self._stick_toward(err, dt)

@@ -29,12 +29,18 @@ pytestmark = pytest.mark.timeout(240)
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESULTS_SCHEMA = json.loads((REPO_ROOT / "studies" / "results.schema.json").read_text())
 
-RUN_COLUMNS = ("run_id, participant, condition, status, started_at, finished_at, success, "
-               "grasp_time_s, grasp_distance_m, input_time_s").split(", ")  # fmt: skip
-TRIAL_COLUMNS = ("trial_id, run_id, object, grasp, success, failure_reason, duration_s, "
-                 "distance_m, input_time_s").split(", ")  # fmt: skip
-SAMPLE_COLUMNS = ("run_id, t_s, ee_x_m, ee_y_m, ee_z_m, force_n, pressure_psi, alpha, "
-                  "input_active, over_table").split(", ")  # fmt: skip
+RUN_COLUMNS = [
+    "run_id", "participant", "condition", "status", "started_at", "finished_at", "success",
+    "grasp_time_s", "grasp_distance_m", "input_time_s",
+]  # fmt: skip
+TRIAL_COLUMNS = [
+    "trial_id", "run_id", "object", "grasp", "success", "failure_reason", "duration_s",
+    "distance_m", "input_time_s",
+]  # fmt: skip
+SAMPLE_COLUMNS = [
+    "run_id", "t_s", "ee_x_m", "ee_y_m", "ee_z_m", "force_n", "pressure_psi", "alpha",
+    "input_active", "over_table",
+]  # fmt: skip
 
 
 @dataclass

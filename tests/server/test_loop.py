@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -10,9 +11,10 @@ from typing import Any
 
 import pytest
 
+from riso_control.controller import Controller
 from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
 from riso_control.sim.world import Simulator, random_layout
-from riso_control.station import SimBackend
+from riso_control.station import SimBackend, Station
 from server.context import idle_station
 from server.db import make_engine, make_session_factory, upgrade_to_head
 from server.loop import ControlLoop
@@ -73,7 +75,14 @@ def rig(tmp_path: Path) -> Iterator[LoopRig]:
         clock=clock,
         sleep=clock.sleep,
     )
-    loop.load(run_id, backend, protocol.controller_config("human"), protocol.trial_timeout_s)
+    loop.load(
+        run_id,
+        Station(
+            backend,
+            Controller(protocol.controller_config("human")),
+            trial_timeout_s=protocol.trial_timeout_s,
+        ),
+    )
     loop.begin_recording(lambda t0_s: RunRecorder(run_id, writer, db, t0_s=t0_s))
     loop.set_console(connected=True, visible=True, gamepad=True)
     try:
@@ -170,7 +179,7 @@ def test_overruns_are_counted_and_missed_slots_skipped(rig: LoopRig) -> None:
     # On time everywhere else (the fake clock wakes exactly when asked).
     assert sorted(deviations)[-3] == pytest.approx(0.0, abs=1e-9)
     # No burst of catch-up ticks after a late one: starts stay a period apart.
-    gaps = [b - a for a, b in zip(starts, starts[1:], strict=False)]
+    gaps = [b - a for a, b in itertools.pairwise(starts)]
     assert min(gaps) == pytest.approx(PERIOD_S)
 
 

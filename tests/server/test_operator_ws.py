@@ -134,9 +134,12 @@ def test_an_invalid_token_is_refused(served: Served) -> None:
         with pytest.raises(InvalidStatus):
             connect(served.ws_url(token), open_timeout=5)
     # The app closes such a socket with 4401 before accepting it.
-    with pytest.raises(WebSocketDisconnect) as refused:
-        with TestClient(served.app).websocket_connect("/ws/operator?token=not-a-token"):
-            pass
+    client = TestClient(served.app)
+    with (
+        pytest.raises(WebSocketDisconnect) as refused,
+        client.websocket_connect("/ws/operator?token=not-a-token"),
+    ):
+        pass
     assert refused.value.code == 4401
 
 
@@ -176,10 +179,10 @@ def test_a_stick_held_forward_moves_the_end_effector_forward(
                 "axes": [0, -2.0, 0, 0],
                 "buttons": [0.0] * 17,
             }
-        ),  # fmt: skip
+        ),
         json.dumps(
             {"type": "gamepad", "seq": "x", "t_ms": 0.0, "axes": FORWARD, "buttons": [0.0] * 17}
-        ),  # fmt: skip
+        ),
         json.dumps(
             {
                 "type": "gamepad",
@@ -189,7 +192,7 @@ def test_a_stick_held_forward_moves_the_end_effector_forward(
                 "buttons": [0.0] * 17,
                 "extra": 1,
             }
-        ),  # fmt: skip
+        ),
         json.dumps({"type": "teleport", "ee": [1, 1, 1]}),
         "x" * 5000,
     ],

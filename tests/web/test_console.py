@@ -62,7 +62,10 @@ def test_gamepad_left_stick_forward_moves_the_arm_forward(
 ) -> None:
     page.add_init_script(FAKE_GAMEPAD)
     _open_console(page, live_server, run)
-    assert page.locator("#input-source").text_content() == "input: gamepad"
+    # The page settles on its input source after its first animation frames.
+    page.wait_for_function(
+        "document.getElementById('input-source').textContent === 'input: gamepad'", timeout=10_000
+    )
     _start(live_server, run, page)
     page.wait_for_function("document.getElementById('ee-x').dataset.value !== undefined")
     before, after = _x_after(page, 1.0)
@@ -74,7 +77,10 @@ def test_keyboard_w_moves_the_arm_forward(
     page: Any, live_server: LiveServer, run: dict[str, Any]
 ) -> None:
     _open_console(page, live_server, run)
-    assert page.locator("#input-source").text_content() == "input: keyboard"
+    # The page settles on its input source after its first animation frames.
+    page.wait_for_function(
+        "document.getElementById('input-source').textContent === 'input: keyboard'", timeout=10_000
+    )
     _start(live_server, run, page)
     page.wait_for_function("document.getElementById('ee-x').dataset.value !== undefined")
     idle_before, idle_after = _x_after(page, 0.5)

@@ -77,6 +77,21 @@ def abort_run(run_id: int, session: DbSession, ctx: Ctx) -> RunPublic:
     return _lifecycle(run_id, session, ctx, "abort")
 
 
+@router.post("/runs/{run_id}/restart", status_code=status.HTTP_201_CREATED)
+def restart_run(run_id: int, session: DbSession, ctx: Ctx) -> RunCreated:
+    """A new run of the same condition replacing an interrupted or aborted one (kept on record).
+
+    To resume an interrupted run at its next object instead, ``POST /runs/{id}/start`` it.
+    """
+    try:
+        run = crud.get_run(session, run_id=run_id)
+        new_run, token = run_control.restart_run(ctx, session, run)
+    except (crud.NotFound, crud.Conflict) as exc:
+        raise _http(exc) from exc
+    fresh = crud.get_run(session, run_id=new_run.id)
+    return RunCreated(**crud.run_public(fresh).model_dump(), operator_token=token)
+
+
 @router.post("/runs/{run_id}/simulate")
 def simulate_run(run_id: int, session: DbSession, ctx: Ctx) -> RunPublic:
     """Sim backend only: a simulated operator performs the whole run, as fast as possible."""

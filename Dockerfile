@@ -1,0 +1,39 @@
+# The RISO console in one image: `riso serve` on the simulator backend (the base install).
+# docker-compose.yml runs it beside PostgreSQL 16; docs/deployment.md is the lab's guide.
+FROM python:3.11-slim
+
+# Extras installed beside the base install, e.g. the rig's drivers:
+#   docker compose build --build-arg RISO_EXTRAS=hardware
+ARG RISO_EXTRAS=
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    RISO_DATA_DIR=/data
+
+WORKDIR /app
+COPY . /app
+# Installed in place (--editable): server/app.py and server/db.py find web/ and migrations/ beside
+# the packages in this source tree, and a plain `pip install .` copies only the packages into
+# site-packages, so the server would start without its pages and fail to migrate. The bytecode is
+# compiled here because the server's user cannot write to /app.
+RUN pip install --editable ".${RISO_EXTRAS:+[${RISO_EXTRAS}]}" \
+    && python -m compileall -q riso_control server studies migrations
+
+# The server runs unprivileged; /data is its own, and a new named volume mounted there takes the
+# owner from the image.
+RUN useradd --system --uid 10001 --user-group --create-home riso \
+    && mkdir -p /data \
+    && chown riso:riso /data
+USER riso
+VOLUME /data
+
+# 8000: console, dashboard and API. 8080: the viser 3D view, which has no authentication.
+EXPOSE 8000 8080
+
+HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('RISO_PORT', '8000') + '/api/health', timeout=4)"]
+
+# Inside the container 0.0.0.0 is needed for Docker's port publishing to reach the server;
+# docker-compose.yml publishes the ports on the host's loopback only.
+CMD ["riso", "serve", "--host", "0.0.0.0", "--allow-lan"]
