@@ -261,16 +261,14 @@ class Controller:
         elif cmd.open and not self.estop:
             finger = "open"
         v, flags = env.limit_velocity(a, grasp_pos, float(state.wrench_ext[2]), dt)
-        if self.estop:
+        if self.estop or (not active and not (v[0] or v[1] or v[2])):
+            # Hold still: no drift from the orientation or posture terms while idle.
             dq = np.zeros(7)
         else:
             omega = cfg.orientation_gain_per_s * kinematics.rotation_error(
                 tcp[:3, :3], self._goal_rot
             )
             dq = kinematics.dls_ik(state.q_rad, jac, np.concatenate([v, omega]), dt, cfg.ik)
-            if not active and not (v[0] or v[1] or v[2]):
-                # Hold still: no drift from the orientation or posture terms while idle.
-                dq = np.zeros(7)
         ee = tcp[:3, 3].copy()
         tx0, tx1, ty0, ty1 = cfg.table_xy_m
         over_table = tx0 <= ee[0] <= tx1 and ty0 <= ee[1] <= ty1

@@ -107,14 +107,16 @@ class SimulatedOperator:
         *,
         scene: SceneGeometry = SceneGeometry(),
         mapping: im.InputMapping | None = None,
+        snapshot_hz: float = 60.0,
     ) -> None:
         self.skill = skill
+        self.snapshot_hz = snapshot_hz
         self.grasps = grasps
         self.rng = rng
         self.scene = scene
         self.mapping = mapping or im.InputMapping()
         self.phase = Phase.CHOOSE
-        self._history: deque[FloatArray] = deque()
+        self._history: deque[tuple[float, FloatArray]] = deque()
         self._noise = [0.0, 0.0, 0.0]
         self._target_obj: ObjectView | None = None
         self._frame = 0
@@ -134,6 +136,8 @@ class SimulatedOperator:
         self._pressed_close = False
         self._clearance_z = 0.0
         self._object_t0 = 0.0
+        self._last_snapshot: GamepadSnapshot | None = None
+        self._next_snapshot_t = 0.0
         self.gave_up: list[str] = []
 
     @property
@@ -149,12 +153,14 @@ class SimulatedOperator:
 
     def _seen_grasp_pos(self, station: Station, dt_s: float) -> FloatArray:
         """Grasp frame positions as the operator sees them: ``reaction_delay_s`` ago."""
-        now = self._sim(station).grasp_positions.copy()
-        self._history.append(now)
-        delay_ticks = max(1, round(self.skill.reaction_delay_s / dt_s))
-        while len(self._history) > delay_ticks:
+        sim = self._sim(station)
+        self._history.append((sim.t_s, sim.grasp_positions.copy()))
+        # Keep the newest view that is at least the reaction delay old (or the oldest there is).
+        while (
+            len(self._history) > 1 and self._history[1][0] <= sim.t_s - self.skill.reaction_delay_s
+        ):
             self._history.popleft()
-        return self._history[0]
+        return self._history[0][1]
 
     def _perceive(self, obj: ObjectView, scale: float = 1.0) -> FloatArray:
         s = self.skill
@@ -201,7 +207,8 @@ class SimulatedOperator:
     def _press(self, button: int) -> None:
         if self._button is None and self._gap_ticks <= 0:
             self._button = button
-            self._button_ticks = 6
+            # Held for about 0.1 s, as a thumb presses a bumper.
+            self._button_ticks = max(1, round(0.1 * self.snapshot_hz))
 
     def _buttons(self, dt_s: float) -> tuple[float, ...]:
         b = [0.0] * im.N_BUTTONS
@@ -305,9 +312,23 @@ class SimulatedOperator:
         return max(above_bin, float(self._perceived[2]) + 0.06)
 
     def act(self, station: Station) -> GamepadSnapshot:
-        """The snapshot for this tick."""
+        """The snapshot for this tick.
+
+        A new snapshot every ``1 / snapshot_hz`` s, as the browser console sends them at its
+        frame rate; the ticks in between apply the last one, as the server loop does.
+        """
         sim = self._sim(station)
-        dt = sim.config.dt_s
+        if self._last_snapshot is not None and sim.t_s < self._next_snapshot_t:
+            return self._last_snapshot
+        self._next_snapshot_t = sim.t_s + 1.0 / self.snapshot_hz - 1e-9
+        snap = self._decide(station)
+        self._last_snapshot = snap
+        return snap
+
+    def _decide(self, station: Station) -> GamepadSnapshot:
+        sim = self._sim(station)
+        # The time between two of this operator's decisions (snapshots).
+        dt = 1.0 / self.snapshot_hz
         t = sim.t_s
         pos = self._seen_grasp_pos(station, dt)
         stick = np.zeros(3)

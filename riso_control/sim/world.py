@@ -203,6 +203,8 @@ class Simulator:
                 obj.pile_radius_m = 0.5 * spec.diameter_m
             self.objects.append(obj)
         self._index = {o.spec.name: i for i, o in enumerate(self.objects)}
+        self._kin_key: tuple[bytes, float] = (b"", -1.0)
+        self._contacts_key: tuple[bytes, float] | None = None
         self._table_dirty = True
         self._pad_touch_cache: list[tuple[int, float, FloatArray]] = []
         self._tip_depth = np.zeros(2)
@@ -301,10 +303,14 @@ class Simulator:
 
     # --- internals -----------------------------------------------------------------------------
     def _update_kinematics(self) -> None:
-        self._tcp, self._jac = kinematics.tcp_jacobian(self.q)
-        self._grasp_pos = kinematics.grasp_frame_positions(
-            self._tcp, self.width_m, self.config.pads
-        )
+        # Arm and fingers at rest (waiting, pressing a bumper): the frames have not moved.
+        key = (self.q.tobytes(), self.width_m)
+        if key != self._kin_key:
+            self._kin_key = key
+            self._tcp, self._jac = kinematics.tcp_jacobian(self.q)
+            self._grasp_pos = kinematics.grasp_frame_positions(
+                self._tcp, self.width_m, self.config.pads
+            )
         vz = (self._grasp_pos[:, 2] - self._prev_grasp_z) / self.config.dt_s
         self._accel_z = (vz - self._vz_prev) / self.config.dt_s
         self._vz_prev = vz
@@ -401,6 +407,11 @@ class Simulator:
         """For each fingertip and pad: the object it presses on and how deep (one numpy pass)."""
         if self._table_dirty:
             self._refresh_table_arrays()
+            self._contacts_key = None
+        elif self._contacts_key == self._kin_key:
+            # Neither the hand nor anything on the table has moved since the last query.
+            return
+        self._contacts_key = self._kin_key
         cfg = self.config
         n_pads = cfg.pads.count
         if float(self._grasp_pos[:, 2].min()) > self._max_top_z + 0.05:
