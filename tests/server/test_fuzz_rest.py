@@ -13,7 +13,8 @@ requests that break the schema (bodies, types, parameters): each must get a 4xx.
 from __future__ import annotations
 
 import collections
-import secrets
+import contextlib
+import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, Phase
 from hypothesis import strategies as st
+from pydantic import BaseModel, ValidationError
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
@@ -33,7 +35,7 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
 )
 
-from server import models
+from server import models, schemas
 from server.app import create_app
 from server.context import ServerContext
 from tests.server.api_fixtures import AUTH, server_context
@@ -61,6 +63,14 @@ OPERATIONS = sorted(
     if path.startswith("/api")
 )
 BODY_OPERATIONS = [op for op in OPERATIONS if op.split()[0] in MUTATING and op != SIMULATE]
+#: The routes that read a JSON body, and the schema of the body.
+BODY_MODELS: dict[str, type[BaseModel]] = {
+    "POST /api/studies": schemas.StudyCreate,
+    "POST /api/studies/{study_id}/participants": schemas.ParticipantCreate,
+    "POST /api/participants/{participant_id}/runs": schemas.RunCreate,
+    "PATCH /api/trials/{trial_id}": schemas.TrialUpdate,
+    "POST /api/estop": schemas.EstopRequest,
+}
 
 _counts: dict[str, collections.Counter[str]] = collections.defaultdict(collections.Counter)
 _negative_counts: dict[str, collections.Counter[str]] = collections.defaultdict(collections.Counter)
@@ -87,25 +97,37 @@ def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dic
 
     study = ok(client.post("/api/studies", json={"name": "fuzz"}, headers=AUTH), 201)
     p1, p2 = (
-        ok(client.post(f"/api/studies/{study['id']}/participants", json={"code": c}, headers=AUTH), 201)
+        ok(
+            client.post(f"/api/studies/{study['id']}/participants", json={"code": c}, headers=AUTH),
+            201,
+        )
         for c in ("P01", "P02")
     )
     running = ok(
-        client.post(f"/api/participants/{p2['id']}/runs", json={"condition": "human"}, headers=AUTH),
+        client.post(
+            f"/api/participants/{p2['id']}/runs", json={"condition": "human"}, headers=AUTH
+        ),
         201,
     )
     ok(client.post(f"/api/runs/{running['id']}/start", headers=AUTH))
     run_ids, trial_ids = [running["id"]], []
     if with_finished:
         finished = ok(
-            client.post(f"/api/participants/{p1['id']}/runs", json={"condition": "shared"}, headers=AUTH),
+            client.post(
+                f"/api/participants/{p1['id']}/runs", json={"condition": "shared"}, headers=AUTH
+            ),
             201,
         )
         # A finished run with trials is written directly: simulating one takes tens of seconds.
         with ctx.sessions.begin() as session:
             run = session.get_one(models.Run, finished["id"])
             run.status = "finished"
-            run.success, run.grasp_time_s, run.grasp_distance_m, run.input_time_s = 0.5, 12.0, 0.8, 6.0
+            run.success, run.grasp_time_s, run.grasp_distance_m, run.input_time_s = (
+                0.5,
+                12.0,
+                0.8,
+                6.0,
+            )
             for index, (obj, grasp, success) in enumerate(
                 (("Egg", "soft", True), ("Chocolate Syrup", "rigid", False))
             ):
@@ -119,7 +141,9 @@ def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dic
             session.flush()
             trial_ids = [t.id for t in run.trials]
         aborted = ok(
-            client.post(f"/api/participants/{p1['id']}/runs", json={"condition": "human"}, headers=AUTH),
+            client.post(
+                f"/api/participants/{p1['id']}/runs", json={"condition": "human"}, headers=AUTH
+            ),
             201,
         )
         with ctx.sessions.begin() as session:
@@ -133,4 +157,219 @@ def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dic
     }
 
 
-@contextlib_fixture := None  # placeholder removed below
+@contextlib.contextmanager
+def _fuzz_server(data_dir: Path, *, with_finished: bool) -> Iterator[Fuzzed]:
+    with server_context("sqlite", data_dir) as ctx:
+        app = create_app(ctx.settings, context=ctx)
+        with TestClient(app) as client:
+            ids = _seed(ctx, client, with_finished=with_finished)
+        yield Fuzzed(ctx, schemathesis.openapi.from_asgi("/openapi.json", app), ids)
+
+
+@pytest.fixture(scope="module")
+def fuzzed(
+    tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+) -> Iterator[Fuzzed]:
+    with _fuzz_server(tmp_path_factory.mktemp("fuzz"), with_finished=True) as served:
+        yield served
+    record_counts(request.config, "rest", _counts)
+    record_counts(request.config, "rest_negative", _negative_counts)
+
+
+@pytest.fixture(scope="module")
+def no_ready_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzzed]:
+    """A server whose only run is running, so that simulate never starts a whole run."""
+    with _fuzz_server(tmp_path_factory.mktemp("fuzz-sim"), with_finished=False) as served:
+        yield served
+
+
+def _state(ctx: ServerContext) -> tuple[Any, ...]:
+    """Everything a request could change: the rows of every table but samples, and the loop."""
+    # Events the loop records go through the database worker: let them land first.
+    ctx.db.flush(10.0)
+    with ctx.sessions() as session:
+        rows = tuple(
+            tuple(tuple(r) for r in session.execute(sa.select(model.__table__)).all())
+            for model in STATE_TABLES
+        )
+    loop = ctx.loop
+    return rows, loop.station.controller.estop, loop.active_run_id, loop.active_status
+
+
+def _operation(served: Fuzzed, label: str) -> Any:
+    method, path = label.split(" ", 1)
+    return served.schema[path][method]
+
+
+def _cases(served: Fuzzed, label: str, mode: schemathesis.GenerationMode) -> st.SearchStrategy[Any]:
+    """Cases for one operation: half with generated path ids, half with ids that exist."""
+    operation = _operation(served, label)
+    names = [p.name for p in operation.path_parameters]
+    known = {n: served.ids[n] for n in names if n in served.ids}
+    generated = operation.as_strategy(generation_mode=mode)
+    if not known:
+        return generated
+    existing = st.fixed_dictionaries({n: st.sampled_from(v) for n, v in known.items()}).flatmap(
+        lambda fixed: operation.as_strategy(generation_mode=mode, path_parameters=fixed)
+    )
+    return st.one_of(generated, existing)
+
+
+def _fuzz(
+    served: Fuzzed,
+    label: str,
+    *,
+    mode: schemathesis.GenerationMode,
+    checks: list[Callable[..., Any]],
+    counts: collections.Counter[str],
+    max_examples: int,
+    rejected_only: bool = False,
+) -> None:
+    failures: list[str] = []
+
+    @hypothesis.settings(
+        max_examples=max_examples,
+        deadline=None,
+        derandomize=True,
+        database=None,
+        phases=[Phase.explicit, Phase.generate],
+        suppress_health_check=list(HealthCheck),
+    )
+    @hypothesis.given(case=_cases(served, label, mode))
+    def run(case: Any) -> None:
+        counts["tried"] += 1
+        before = _state(served.ctx)
+        # The admin token on every request, unless the case is about a broken token.
+        auth = {} if served.schema.is_security_param_negated(case) else AUTH
+        if auth:
+            counts["authenticated"] += 1
+        try:
+            response = case.call(headers=auth)
+        except Exception as exc:  # an exception out of the app is a 500 the client never saw
+            counts["exception"] += 1
+            failures.append(f"{type(exc).__name__}: {exc}\n{case.as_curl_command(headers=auth)}")
+            return
+        status = response.status_code
+        counts[f"{status // 100}xx"] += 1
+        try:
+            case.validate_response(response, checks=checks, headers=auth)
+        except Exception as exc:
+            failures.append(str(exc)[:2000])
+        if rejected_only and not 400 <= status < 500:
+            failures.append(
+                f"invalid request answered {status}: {case.as_curl_command(headers=auth)}"
+            )
+        if 400 <= status < 500 and _state(served.ctx) != before:
+            failures.append(
+                f"a rejected request ({status}) changed the state: "
+                f"{case.as_curl_command(headers=auth)}\n{response.text[:500]}"
+            )
+
+    run()
+    assert not failures, f"{len(failures)} failures, first:\n" + "\n---\n".join(failures[:3])
+
+
+@pytest.mark.parametrize("label", [op for op in OPERATIONS if op != SIMULATE])
+def test_every_route_answers_valid_requests_without_a_server_error(
+    fuzzed: Fuzzed, label: str
+) -> None:
+    _fuzz(
+        fuzzed,
+        label,
+        mode=schemathesis.GenerationMode.POSITIVE,
+        checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
+        counts=_counts[label],
+        max_examples=MAX_EXAMPLES,
+    )
+    assert _counts[label]["tried"] >= 1
+
+
+def test_simulate_is_fuzzed_a_little_without_a_server_error(no_ready_run: Fuzzed) -> None:
+    _fuzz(
+        no_ready_run,
+        SIMULATE,
+        mode=schemathesis.GenerationMode.POSITIVE,
+        checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
+        counts=_counts[SIMULATE],
+        max_examples=SIMULATE_EXAMPLES,
+    )
+    # Every run on this server is running: nothing was simulated.
+    with no_ready_run.ctx.sessions() as session:
+        statuses = set(session.scalars(sa.select(models.Run.status)))
+    assert statuses == {"running"}
+
+
+@pytest.mark.parametrize("label", BODY_OPERATIONS)
+def test_an_invalid_request_is_a_4xx_and_changes_nothing(fuzzed: Fuzzed, label: str) -> None:
+    _fuzz(
+        fuzzed,
+        label,
+        mode=schemathesis.GenerationMode.NEGATIVE,
+        checks=[not_a_server_error, negative_data_rejection, response_schema_conformance],
+        counts=_negative_counts[label],
+        max_examples=MAX_EXAMPLES,
+        rejected_only=True,
+    )
+
+
+def _is_valid_body(label: str, body: bytes) -> bool:
+    try:
+        BODY_MODELS[label].model_validate(json.loads(body))
+    except (ValueError, ValidationError, RecursionError):
+        return False
+    return True
+
+
+def test_every_route_with_a_body_is_fuzzed_with_junk() -> None:
+    with_body = {
+        f"{method.upper()} {path}"
+        for path, item in _ROUTES.items()
+        for method, operation in item.items()
+        if "requestBody" in operation
+    }
+    assert with_body == set(BODY_MODELS)
+
+
+@pytest.mark.parametrize("label", sorted(BODY_MODELS))
+def test_junk_bodies_are_a_4xx_and_change_nothing(fuzzed: Fuzzed, label: str) -> None:
+    """Bodies that are not what the schema says at all: any JSON, broken JSON, wrong encoding."""
+    method, path = label.split(" ", 1)
+    ids = {name: values[0] for name, values in fuzzed.ids.items()}
+    url = path.format(**ids)
+    counts = _negative_counts[f"{label} (junk body)"]
+    junk_json = st.recursive(
+        st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=50),
+        lambda inner: (
+            st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=10), inner, max_size=5)
+        ),
+        max_leaves=20,
+    )
+    raw = st.binary(max_size=200) | st.sampled_from(
+        [b"", b"{", b"null", b'{"code": NaN}', b'{"name": Infinity}', b"[" * 5000, b"\xff\xfe"]
+    )
+    failures: list[str] = []
+    with TestClient(fuzzed.schema.app, raise_server_exceptions=False) as client:
+
+        @hypothesis.settings(
+            max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
+            suppress_health_check=list(HealthCheck),
+        )  # fmt: skip
+        @hypothesis.given(body=junk_json.map(lambda v: json.dumps(v).encode()) | raw)
+        def run(body: bytes) -> None:
+            if _is_valid_body(label, body):
+                return
+            counts["tried"] += 1
+            before = _state(fuzzed.ctx)
+            resp = client.request(
+                method, url, content=body, headers={**AUTH, "Content-Type": "application/json"}
+            )
+            counts[f"{resp.status_code // 100}xx"] += 1
+            if not 400 <= resp.status_code < 500:
+                failures.append(f"{body[:200]!r} -> {resp.status_code} {resp.text[:200]}")
+            elif _state(fuzzed.ctx) != before:
+                failures.append(f"{body[:200]!r} -> {resp.status_code} changed the state")
+            elif "detail" not in resp.json():
+                failures.append(f"{body[:200]!r} -> {resp.status_code} without a detail")
+
+        run()
+    assert not failures, "\n".join(failures[:5])
