@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import secrets
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
@@ -25,6 +25,9 @@ from server.sample_writer import SampleWriter
 from server.security import AdminToken, resolve_admin_token
 from server.spool import FileSpool, SpoolReplayer
 from studies.protocol import Protocol, load_protocol
+
+if TYPE_CHECKING:
+    from riso_control.drivers.hardware import RigBackend
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +54,9 @@ class ServerContext:
     protocols: dict[str, Protocol] = field(default_factory=dict)
     viewer: Any = None
     replayer: SpoolReplayer | None = None
+    #: The rig's devices, connected at the first hardware run and kept until the server stops
+    #: (the arm's controller takes one client at a time: every run must share the connection).
+    rig: RigBackend | None = None
 
     def protocol(self, name: str) -> Protocol:
         if name not in self.protocols:
@@ -58,11 +64,22 @@ class ServerContext:
         return self.protocols[name]
 
     def make_backend(self, protocol: Protocol, layout: list[Placement]) -> Backend:
-        """The backend for a run: the simulator with the run's layout, or the rig."""
-        if self.settings.backend == "hardware":
-            from riso_control.drivers.hardware import hardware_backend
+        """The backend for a run: the simulator with the run's layout, or the rig.
 
-            return hardware_backend(self.settings.rig, protocol.catalog())
+        The rig is connected once and reset for each run: its objects are the camera's, or
+        without a camera the run's planned layout (the experimenter placed them per the setup
+        sheet), so that the controller has the run's objects to infer and assist toward.
+        """
+        if self.settings.backend == "hardware":
+            from riso_control.drivers.hardware import hardware_backend, planned_views
+
+            specs = protocol.catalog()
+            if self.rig is None:
+                self.rig = hardware_backend(self.settings.rig, specs)
+            self.rig.specs = specs
+            self.rig.dt_s = 1.0 / protocol.control_rate_hz
+            self.rig.reset_for_run(planned_views(specs, layout, self.rig.scene.table_z_m))
+            return self.rig
         from riso_control.sim.world import SimConfig
 
         specs = protocol.catalog()
@@ -70,6 +87,9 @@ class ServerContext:
 
     def close(self) -> None:
         self.loop.stop()
+        if self.rig is not None:
+            self.rig.close()
+            self.rig = None
         if self.viewer is not None and hasattr(self.viewer, "stop"):
             self.viewer.stop()
         if self.replayer is not None:

@@ -14,6 +14,7 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from riso_control.controller import Controller
+from riso_control.drivers.base import DeviceError
 from riso_control.station import SimBackend, Station
 from server import crud, models
 from server.context import ServerContext, layout_from_json
@@ -28,13 +29,22 @@ def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
     """Load the run into the control loop and start recording it."""
     if run.status not in ("ready", "interrupted"):
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can start")
+    if run.status == "interrupted":
+        replaced_by = _restarted_as(session, run.id)
+        if replaced_by is not None:
+            raise crud.Conflict(f"run {run.id} was restarted as run {replaced_by}; start that one")
     active = ctx.loop.active_run_id
     if active is not None and ctx.loop.active_status == "running" and active != run.id:
         raise crud.Conflict(f"run {active} is running on the robot; finish it first")
     study = run.participant.study
     protocol = ctx.protocol(study.protocol)
     config = protocol.controller_config(run.condition)
-    backend = ctx.make_backend(protocol, layout_from_json(run.layout))
+    try:
+        backend = ctx.make_backend(protocol, layout_from_json(run.layout))
+    except (DeviceError, ValueError) as exc:
+        # A rig that does not answer (or a wrong rig.toml) is the experimenter's to fix: say
+        # which device and why, rather than failing the request with a 500.
+        raise crud.Conflict(f"cannot start run {run.id}: {exc}") from exc
     first_trial = int(
         session.scalar(
             sa.select(sa.func.coalesce(sa.func.max(models.Trial.index) + 1, 0)).where(
@@ -44,14 +54,15 @@ def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
         or 0
     )
     run_id = run.id
-    first_tick = int(
-        session.scalar(
-            sa.select(sa.func.coalesce(sa.func.max(models.Sample.tick) + 1, 0)).where(
-                models.Sample.run_id == run_id
-            )
-        )
-        or 0
-    )
+    next_tick, last_t_s = session.execute(
+        sa.select(
+            sa.func.coalesce(sa.func.max(models.Sample.tick) + 1, 0), sa.func.max(models.Sample.t_s)
+        ).where(models.Sample.run_id == run_id)
+    ).one()
+    first_tick = int(next_tick or 0)
+    # A resumed run's clock carries on one period after its last stored sample: the metrics need
+    # t_s non-decreasing in tick order, and the downtime of a crash is no time on task.
+    resume_t_s = 0.0 if last_t_s is None else float(last_t_s) + ctx.loop.period_s
 
     # Resuming an interrupted run: the objects already attempted are off the table.
     attempted = [
@@ -73,7 +84,9 @@ def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
         ctx.loop.load(run_id, station)
 
         def factory(t0_s: float) -> RunRecorder:
-            rec = RunRecorder(run_id, ctx.writer, ctx.db, t0_s=t0_s, first_trial_index=first_trial)
+            rec = RunRecorder(
+                run_id, ctx.writer, ctx.db, t0_s=t0_s - resume_t_s, first_trial_index=first_trial
+            )
             rec.tick_index = first_tick
             return rec
 
@@ -94,6 +107,11 @@ def _finalise(ctx: ServerContext, session: Session, run: models.Run, *, status: 
     # Everything the run wrote must be durable before its metrics are computed from it.
     ctx.writer.flush(30.0)
     ctx.db.flush(30.0)
+    if ctx.replayer is not None:
+        # Samples spooled during a database outage are in no table until replayed, and the
+        # replayer only looks every few seconds: a run finished just after the database came
+        # back would get its metrics from part of its samples.
+        ctx.replayer.replay_once()
     # A new transaction, so that the metrics see every sample just flushed (a SQLite transaction
     # keeps the snapshot of its first read) and the writes below do not fail on a stale snapshot.
     session.commit()
@@ -130,6 +148,9 @@ def restart_run(ctx: ServerContext, session: Session, run: models.Run) -> tuple[
         raise crud.Conflict(
             f"run {run.id} is {run.status}; only an interrupted or aborted run restarts"
         )
+    replaced_by = _restarted_as(session, run.id)
+    if replaced_by is not None:
+        raise crud.Conflict(f"run {run.id} was already restarted as run {replaced_by}")
     protocol = ctx.protocol(run.participant.study.protocol)
     new_run, token = crud.create_run(
         session, participant=run.participant, condition=run.condition, protocol=protocol, seed=None
@@ -137,6 +158,20 @@ def restart_run(ctx: ServerContext, session: Session, run: models.Run) -> tuple[
     session.add(models.Event(run_id=run.id, kind="restarted", data={"new_run": new_run.id}))
     session.commit()
     return new_run, token
+
+
+def _restarted_as(session: Session, run_id: int) -> int | None:
+    """The run that replaced ``run_id`` through :func:`restart_run`, if any.
+
+    The old run keeps its status as a record, so the "restarted" event is what says it was
+    replaced: resuming it as well would give the participant two runs of one condition.
+    """
+    data = session.scalar(
+        sa.select(models.Event.data)
+        .where(models.Event.run_id == run_id, models.Event.kind == "restarted")
+        .limit(1)
+    )
+    return None if data is None else int(data["new_run"])
 
 
 def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:

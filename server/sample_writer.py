@@ -257,7 +257,9 @@ class SampleWriter:
         retry_initial_s: First backoff after a failed batch.
         retry_max_s: Longest backoff.
         spool: Optional place for batches while the database is down.
-        spill_after_s: With a spool, how long a batch keeps failing before it is spilled.
+        spill_after_s: With a spool, how long a batch keeps failing before it is spilled. Once
+            one batch has been spilled the database is known to be away, and every later batch
+            that fails is spilled at once, until a batch is written again.
 
     Raises:
         ValueError: For a database other than SQLite or PostgreSQL, or bad sizes.
@@ -301,6 +303,11 @@ class SampleWriter:
         self._dropped_since_log = 0
         self._last_drop_log_s = -float("inf")
 
+        # Set when a batch was spilled and cleared by the next batch written: the outage is
+        # known, so later batches go to the spool after one failed attempt. Without it each batch
+        # would wait out spill_after_s (and its backoff) in memory, so a crash during an outage
+        # would lose seconds of samples. Only the writer thread touches it.
+        self._in_outage = False
         self._closing = False
         self._abandon = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sample-writer", daemon=True)
@@ -500,21 +507,24 @@ class SampleWriter:
                     self._last_error = f"{type(exc).__name__}: {exc}".splitlines()[0]
                 if not isinstance(exc, sa.exc.SQLAlchemyError):
                     logger.exception("unexpected error writing samples")
+                spill = self._spool is not None and (
+                    self._in_outage or now_s - first_failure_s >= self._spill_after_s
+                )
+                if spill or self._abandon.is_set():
+                    self._give_up(batch)
+                    return
                 logger.warning(
                     "sample batch of %d row(s) failed (%s); retrying in %.2f s",
                     len(batch),
                     self._last_error,
                     backoff_s,
                 )
-                spill = self._spool is not None and now_s - first_failure_s >= self._spill_after_s
-                if spill or self._abandon.is_set():
-                    self._give_up(batch)
-                    return
                 if self._abandon.wait(backoff_s):
                     self._give_up(batch)
                     return
                 backoff_s = min(backoff_s * 2.0, self._retry_max_s)
                 continue
+            self._in_outage = False
             with self._lock:
                 self._written += written
                 self._rejected += rejected
@@ -529,6 +539,7 @@ class SampleWriter:
             except Exception:
                 logger.exception("sample spool failed; %d sample(s) lost", len(batch))
             else:
+                self._in_outage = True
                 with self._lock:
                     self._spilled += len(batch)
                     self._durable += len(batch)

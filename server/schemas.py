@@ -16,9 +16,14 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+#: Free text a client sends to be stored: anything but NUL. PostgreSQL text columns cannot hold
+#: U+0000 (the insert fails, a 500) while SQLite stores it, so it is refused here for both.
+NO_NUL = r"^[^\x00]*$"
+
+
 # --- studies ---------------------------------------------------------------------------------
 class StudyCreate(StrictModel):
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200, pattern=NO_NUL)
     protocol: Literal["riso-2023"] = "riso-2023"
 
 
@@ -88,8 +93,8 @@ class TrialPublic(BaseModel):
 
 class TrialUpdate(StrictModel):
     success: bool | None = None
-    failure_reason: str | None = Field(default=None, max_length=500)
-    note: str | None = Field(default=None, max_length=2000)
+    failure_reason: str | None = Field(default=None, max_length=500, pattern=NO_NUL)
+    note: str | None = Field(default=None, max_length=2000, pattern=NO_NUL)
 
 
 class RunPublic(BaseModel):
@@ -196,7 +201,9 @@ class StateMessage(BaseModel):
 
 
 class EstopRequest(StrictModel):
-    source: str = Field(default="api", max_length=32)
+    # Written to the server log and the event table: a plain name ("dashboard", "api"), so that a
+    # client cannot put control characters or forged log lines there.
+    source: str = Field(default="api", min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.:-]+$")
 
 
 class Health(BaseModel):

@@ -56,6 +56,7 @@ class FileSpool:
 
     def spill(self, rows: Sequence[SampleRow]) -> None:
         with self._lock:
+            new_file = self._current is None
             if self._current is None:
                 self._current = self.directory / f"spool-{time.time_ns()}.jsonl"
             with self._current.open("a", encoding="utf-8") as fh:
@@ -64,7 +65,13 @@ class FileSpool:
                 fh.flush()
                 # Durable before the writer counts the rows as safe.
                 os.fsync(fh.fileno())
-        log.warning("database unavailable: spooled %d sample(s) to %s", len(rows), self._current)
+        # Once per outage at warning level: during one the writer spills every batch interval.
+        log.log(
+            logging.WARNING if new_file else logging.DEBUG,
+            "database unavailable: spooled %d sample(s) to %s",
+            len(rows),
+            self._current,
+        )
 
     def close_file(self) -> None:
         """Start a new file for the next outage (the current one may now be replayed)."""
@@ -104,6 +111,9 @@ class SpoolReplayer:
         self.engine = engine
         self.interval_s = interval_s
         self.replayed = 0
+        # The replay thread and a run being finished (server.run_control) both replay; one at a
+        # time, so that a file is not read twice and then unlinked twice.
+        self._replay_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="spool-replay", daemon=True)
         self._thread.start()
@@ -118,6 +128,10 @@ class SpoolReplayer:
 
     def replay_once(self) -> int:
         """Replay every finished spool file now; returns the rows submitted."""
+        with self._replay_lock:
+            return self._replay_locked()
+
+    def _replay_locked(self) -> int:
         if not self.spool.pending_files() or not self._database_up():
             return 0
         # The database is back: this outage's file is complete.

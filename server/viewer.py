@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import queue
 import threading
 import time
@@ -149,6 +150,13 @@ def load_recorded_run(
 # --- optional real Panda meshes -----------------------------------------------------------------
 def find_panda_urdf() -> tuple[Path | None, str]:
     """The Panda URDF of an installed package that ships its meshes, or None and why not."""
+    # The example-robot-data wheel installs its robots as data under cmeel.prefix (its Python
+    # module needs pinocchio, which we do not), so look for the files themselves first.
+    shipped = "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
+    for entry in sys.path:
+        candidate = Path(entry) / shipped
+        if candidate.exists():
+            return candidate, "example-robot-data"
     try:
         import example_robot_data  # type: ignore[import-not-found,unused-ignore]
 
@@ -533,6 +541,9 @@ class Viewer:
             )
             return state, recorded.objects_at(i), status
         view = self.source()
+        if view is None:
+            # Nothing published yet (the loop has not ticked): draw the empty scene.
+            return None, (), "**Live** · waiting for the control loop"
         tick = getattr(view, "tick", None)
         record = tick.record if tick is not None else None
         run = getattr(view, "run_id", None)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +28,7 @@ from riso_control.catalog import ObjectSpec
 from riso_control.drivers.base import Arm, FloatArray, Gripper, ObjectDetector, PressureRegulator
 from riso_control.drivers.rig import CameraConfig
 from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
-from riso_control.sim.world import SceneGeometry
+from riso_control.sim.world import Placement, SceneGeometry
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +48,11 @@ class _Grasp:
 
 @dataclass
 class RigBackend:
-    """Devices composed into a backend. Every device is already connected."""
+    """Devices composed into a backend. Every device is already connected.
+
+    The loop thread ticks it while a request thread may prepare the next run on it (a rig has one
+    arm, so a server keeps one backend for its whole life): a lock makes each call atomic.
+    """
 
     arm: Arm
     gripper: Gripper
@@ -62,12 +68,19 @@ class RigBackend:
     _events: list[WorldEvent] = field(default_factory=list)
     _state: RobotState | None = None
     _force_n: float = 0.0
+    #: A velocity motion was sent since the last stop (so a zero command must stop the arm).
+    _moving: bool = False
+    _lock: threading.RLock = field(default_factory=threading.RLock)
 
     def __post_init__(self) -> None:
         self.refresh_objects()
 
     # --- Backend -------------------------------------------------------------------------------
     def read_state(self) -> RobotState:
+        with self._lock:
+            return self._read_state()
+
+    def _read_state(self) -> RobotState:
         arm = self.arm.read_state()
         hand = self.gripper.read_state()
         pressure = self.pressure.commanded_psi
@@ -86,13 +99,22 @@ class RigBackend:
         return state
 
     def send(self, command: RobotCommand) -> None:
+        with self._lock:
+            self._send(command)
+
+    def _send(self, command: RobotCommand) -> None:
         dq = np.asarray(command.dq_radps, dtype=np.float64)
         if not np.all(np.isfinite(dq)):
+            self._moving = False
             self.arm.stop()
             return
         if np.any(dq):
+            self._moving = True
             self.arm.send_joint_velocity(dq, MOTION_HOLD_S)
-        else:
+        elif self._moving:
+            # Stop once, on the first zero command: stopping an arm at rest every idle tick
+            # costs a round trip to the robot (about 1 ms) that the 10 ms period cannot spare.
+            self._moving = False
             self.arm.stop()
         self.pressure.set_pressure_psi(command.pressure_setpoint_psi)
         self._force_n = command.grip_force_n
@@ -105,14 +127,17 @@ class RigBackend:
 
     def advance(self) -> list[WorldEvent]:
         # Time passes by itself on a rig; the loop's clock paces the ticks.
-        events, self._events = self._events, []
+        with self._lock:
+            events, self._events = self._events, []
         return events
 
     def objects(self) -> list[ObjectView]:
-        return list(self._objects)
+        with self._lock:
+            return list(self._objects)
 
     def clear_object(self, name: str) -> None:
-        self._objects = [o if o.name != name else _with_status(o, "cleared") for o in self._objects]
+        with self._lock:
+            self._set_status(name, "cleared")
 
     # --- world model ---------------------------------------------------------------------------
     def refresh_objects(self) -> None:
@@ -134,11 +159,25 @@ class RigBackend:
                     status="table",
                 )
             )
-        self._objects = views
+        with self._lock:
+            self._objects = views
 
     def set_layout(self, views: list[ObjectView]) -> None:
         """Use the run's planned layout when there is no camera (the experimenter placed them)."""
-        self._objects = list(views)
+        with self._lock:
+            self._objects = list(views)
+
+    def reset_for_run(self, planned: list[ObjectView]) -> None:
+        """A new run's table: what the camera sees, or else the planned layout (the experimenter
+        placed the objects per the setup sheet). Nothing inferred from the last run carries over.
+        """
+        with self._lock:
+            self._grasp = None
+            self._events = []
+            if self.detector is not None:
+                self.refresh_objects()
+            else:
+                self.set_layout(planned)
 
     def _nearest(self, point: FloatArray) -> str | None:
         live = [o for o in self._objects if o.status == "table"]
@@ -189,6 +228,34 @@ class RigBackend:
 
 def _with_status(o: ObjectView, status: str) -> ObjectView:
     return ObjectView(o.name, o.grasp, o.centre_m, o.height_m, o.yaw_rad, status, o.remaining)
+
+
+def planned_views(
+    specs: Sequence[ObjectSpec], layout: Sequence[Placement], table_z_m: float = 0.0
+) -> list[ObjectView]:
+    """The objects of a run's planned layout as the controller sees them, all on the table.
+
+    Args:
+        specs: the protocol's catalog; placements of names not in it are skipped.
+        layout: where the setup sheet puts each object (base frame).
+        table_z_m: the table top's height in the base frame [m].
+
+    Returns:
+        One view per placement, centred half its height above the table, as the simulator's are.
+    """
+    by_name = {s.name: s for s in specs}
+    return [
+        ObjectView(
+            name=p.name,
+            grasp=by_name[p.name].grasp,
+            centre_m=np.array([p.x_m, p.y_m, table_z_m + 0.5 * by_name[p.name].height_m]),
+            height_m=by_name[p.name].height_m,
+            yaw_rad=p.yaw_rad,
+            status="table",
+        )
+        for p in layout
+        if p.name in by_name
+    ]
 
 
 def _realsense_detector(
@@ -247,10 +314,22 @@ def hardware_backend(rig_path: Path | None, specs: tuple[ObjectSpec, ...]) -> Ri
     detector: ObjectDetector | None = None
     if rig.camera is not None:
         detector = _realsense_detector(rig.camera, specs, arm)
-    for device in (arm, hand, pressure, detector):
-        if device is not None:
-            device.connect()
-    backend = RigBackend(arm, hand, pressure, specs, detector)
-    if not math.isfinite(backend.pressure.commanded_psi):
-        raise ValueError("pad regulator reports a non-finite pressure")
+    connected: list[Arm | Gripper | PressureRegulator | ObjectDetector] = []
+    try:
+        for device in (arm, hand, pressure, detector):
+            if device is not None:
+                device.connect()
+                connected.append(device)
+        backend = RigBackend(arm, hand, pressure, specs, detector)
+        if not math.isfinite(backend.pressure.commanded_psi):
+            raise ValueError("pad regulator reports a non-finite pressure")
+    except BaseException:
+        # The arm's controller takes one client at a time: a connection left open by a failed
+        # start-up would make every later attempt hang.
+        for device in reversed(connected):
+            try:
+                device.close()
+            except Exception:
+                log.exception("closing %s failed", getattr(device, "name", device))
+        raise
     return backend

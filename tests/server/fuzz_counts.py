@@ -38,8 +38,16 @@ def record_counts(
     existing[section] = {"total": total, "per_input": {k: dict(v) for k, v in counts.items()}}
     COUNTS_PATH.write_text(json.dumps(existing, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     reporter = config.pluginmanager.get_plugin("terminalreporter")
-    if reporter is not None:
-        reporter.write_line(
-            f"fuzz counts [{section}]: {total} inputs tried over {len(counts)} kinds "
-            f"(details in {COUNTS_PATH.relative_to(REPO_ROOT)})"
-        )
+    capture = config.pluginmanager.get_plugin("capturemanager")
+    if reporter is None:
+        return
+    line = (
+        f"fuzz counts [{section}]: {total} inputs tried over {len(counts)} kinds "
+        f"(details in {COUNTS_PATH.relative_to(REPO_ROOT)})"
+    )
+    # Printed past pytest's output capture, so that the counts show in every run's output.
+    if capture is not None:
+        with capture.global_and_fixture_disabled():
+            reporter.write_line(line)
+    else:
+        reporter.write_line(line)

@@ -16,7 +16,7 @@ import collections
 import contextlib
 import json
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,7 @@ MAX_EXAMPLES = 40
 #: on a server that has no ready run (the happy path is in test_api_flow.py).
 SIMULATE_EXAMPLES = 8
 SIMULATE = "POST /api/runs/{run_id}/simulate"
-#: Routes that take a body or change state: fuzzed again with only invalid requests.
+#: Routes that change state: fuzzed again with only invalid requests.
 MUTATING = ("POST", "PATCH", "PUT", "DELETE")
 #: Tables whose rows a rejected request must leave alone. Samples are left out: the running run's
 #: loop appends them 100 times a second whatever the API does.
@@ -62,7 +62,14 @@ OPERATIONS = sorted(
     for method in item
     if path.startswith("/api")
 )
-BODY_OPERATIONS = [op for op in OPERATIONS if op.split()[0] in MUTATING and op != SIMULATE]
+#: Those with something a client can get wrong besides the token (a body or a path id).
+REFUSABLE = [
+    op
+    for op in OPERATIONS
+    if op.split()[0] in MUTATING
+    and op != SIMULATE
+    and ("requestBody" in _ROUTES[op.split()[1]][op.split()[0].lower()] or "{" in op)
+]
 #: The routes that read a JSON body, and the schema of the body.
 BODY_MODELS: dict[str, type[BaseModel]] = {
     "POST /api/studies": schemas.StudyCreate,
@@ -80,15 +87,29 @@ _negative_counts: dict[str, collections.Counter[str]] = collections.defaultdict(
 class Fuzzed:
     """A served app with a small study in it, and the schemathesis view of its API."""
 
+    backend: str
     ctx: ServerContext
     schema: Any
-    #: Existing ids per path parameter name, for steering the fuzzer past the 404s.
-    ids: dict[str, list[int]] = field(default_factory=dict)
+
+    def ids(self) -> dict[str, list[int]]:
+        """The ids that exist now, per path parameter name (to steer the fuzzer past 404s)."""
+        tables = {
+            "study_id": models.Study,
+            "participant_id": models.Participant,
+            "run_id": models.Run,
+            "trial_id": models.Trial,
+        }
+        with self.ctx.sessions() as session:
+            found = {
+                name: list(session.scalars(sa.select(model.id).order_by(model.id)))
+                for name, model in tables.items()
+            }
+        return {name: ids for name, ids in found.items() if ids}
 
 
-def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dict[str, list[int]]:
+def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> None:
     """A study, two participants, one run running on the loop and (optionally) a finished run
-    with coded trials and an aborted one; returns the ids that exist."""
+    with trials and an aborted one."""
 
     def ok(resp: Any, code: int = 200) -> dict[str, Any]:
         assert resp.status_code == code, resp.text
@@ -110,7 +131,6 @@ def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dic
         201,
     )
     ok(client.post(f"/api/runs/{running['id']}/start", headers=AUTH))
-    run_ids, trial_ids = [running["id"]], []
     if with_finished:
         finished = ok(
             client.post(
@@ -138,8 +158,6 @@ def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dic
                     distance_m=0.4, input_time_s=3.0, items_delivered=int(success),
                 )  # fmt: skip
                 session.add(trial)
-            session.flush()
-            trial_ids = [t.id for t in run.trials]
         aborted = ok(
             client.post(
                 f"/api/participants/{p1['id']}/runs", json={"condition": "human"}, headers=AUTH
@@ -148,38 +166,32 @@ def _seed(ctx: ServerContext, client: TestClient, *, with_finished: bool) -> dic
         )
         with ctx.sessions.begin() as session:
             session.get_one(models.Run, aborted["id"]).status = "aborted"
-        run_ids += [finished["id"], aborted["id"]]
-    return {
-        "study_id": [study["id"]],
-        "participant_id": [p1["id"], p2["id"]],
-        "run_id": run_ids,
-        "trial_id": trial_ids or [1],
-    }
 
 
 @contextlib.contextmanager
-def _fuzz_server(data_dir: Path, *, with_finished: bool) -> Iterator[Fuzzed]:
-    with server_context("sqlite", data_dir) as ctx:
+def _fuzz_server(kind: str, data_dir: Path, *, with_finished: bool) -> Iterator[Fuzzed]:
+    with server_context(kind, data_dir) as ctx:
         app = create_app(ctx.settings, context=ctx)
         with TestClient(app) as client:
-            ids = _seed(ctx, client, with_finished=with_finished)
-        yield Fuzzed(ctx, schemathesis.openapi.from_asgi("/openapi.json", app), ids)
+            _seed(ctx, client, with_finished=with_finished)
+        yield Fuzzed(kind, ctx, schemathesis.openapi.from_asgi("/openapi.json", app))
 
 
 @pytest.fixture(scope="module")
 def fuzzed(
-    tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+    backend: str, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
 ) -> Iterator[Fuzzed]:
-    with _fuzz_server(tmp_path_factory.mktemp("fuzz"), with_finished=True) as served:
+    """The fuzzed server, on SQLite and on the real PostgreSQL (which refuses more strings)."""
+    with _fuzz_server(backend, tmp_path_factory.mktemp("fuzz"), with_finished=True) as served:
         yield served
     record_counts(request.config, "rest", _counts)
     record_counts(request.config, "rest_negative", _negative_counts)
 
 
 @pytest.fixture(scope="module")
-def no_ready_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzzed]:
+def no_ready_run(backend: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzzed]:
     """A server whose only run is running, so that simulate never starts a whole run."""
-    with _fuzz_server(tmp_path_factory.mktemp("fuzz-sim"), with_finished=False) as served:
+    with _fuzz_server(backend, tmp_path_factory.mktemp("sim"), with_finished=False) as served:
         yield served
 
 
@@ -205,7 +217,8 @@ def _cases(served: Fuzzed, label: str, mode: schemathesis.GenerationMode) -> st.
     """Cases for one operation: half with generated path ids, half with ids that exist."""
     operation = _operation(served, label)
     names = [p.name for p in operation.path_parameters]
-    known = {n: served.ids[n] for n in names if n in served.ids}
+    ids = served.ids()
+    known = {n: ids[n] for n in names if n in ids}
     generated = operation.as_strategy(generation_mode=mode)
     if not known:
         return generated
@@ -237,12 +250,14 @@ def _fuzz(
     )
     @hypothesis.given(case=_cases(served, label, mode))
     def run(case: Any) -> None:
+        if rejected_only and served.schema.is_security_param_negated(case):
+            # A wrong token is a 401 whatever else is wrong (test_security.py covers tokens):
+            # spend the examples on what the route itself must refuse.
+            hypothesis.reject()
         counts["tried"] += 1
         before = _state(served.ctx)
         # The admin token on every request, unless the case is about a broken token.
         auth = {} if served.schema.is_security_param_negated(case) else AUTH
-        if auth:
-            counts["authenticated"] += 1
         try:
             response = case.call(headers=auth)
         except Exception as exc:  # an exception out of the app is a 500 the client never saw
@@ -278,10 +293,9 @@ def test_every_route_answers_valid_requests_without_a_server_error(
         label,
         mode=schemathesis.GenerationMode.POSITIVE,
         checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
-        counts=_counts[label],
+        counts=_counts[f"{label} [{fuzzed.backend}]"],
         max_examples=MAX_EXAMPLES,
     )
-    assert _counts[label]["tried"] >= 1
 
 
 def test_simulate_is_fuzzed_a_little_without_a_server_error(no_ready_run: Fuzzed) -> None:
@@ -290,7 +304,7 @@ def test_simulate_is_fuzzed_a_little_without_a_server_error(no_ready_run: Fuzzed
         SIMULATE,
         mode=schemathesis.GenerationMode.POSITIVE,
         checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
-        counts=_counts[SIMULATE],
+        counts=_counts[f"{SIMULATE} [{no_ready_run.backend}]"],
         max_examples=SIMULATE_EXAMPLES,
     )
     # Every run on this server is running: nothing was simulated.
@@ -299,14 +313,14 @@ def test_simulate_is_fuzzed_a_little_without_a_server_error(no_ready_run: Fuzzed
     assert statuses == {"running"}
 
 
-@pytest.mark.parametrize("label", BODY_OPERATIONS)
+@pytest.mark.parametrize("label", REFUSABLE)
 def test_an_invalid_request_is_a_4xx_and_changes_nothing(fuzzed: Fuzzed, label: str) -> None:
     _fuzz(
         fuzzed,
         label,
         mode=schemathesis.GenerationMode.NEGATIVE,
         checks=[not_a_server_error, negative_data_rejection, response_schema_conformance],
-        counts=_negative_counts[label],
+        counts=_negative_counts[f"{label} [{fuzzed.backend}]"],
         max_examples=MAX_EXAMPLES,
         rejected_only=True,
     )
@@ -334,9 +348,9 @@ def test_every_route_with_a_body_is_fuzzed_with_junk() -> None:
 def test_junk_bodies_are_a_4xx_and_change_nothing(fuzzed: Fuzzed, label: str) -> None:
     """Bodies that are not what the schema says at all: any JSON, broken JSON, wrong encoding."""
     method, path = label.split(" ", 1)
-    ids = {name: values[0] for name, values in fuzzed.ids.items()}
+    ids = {name: values[0] for name, values in fuzzed.ids().items()}
     url = path.format(**ids)
-    counts = _negative_counts[f"{label} (junk body)"]
+    counts = _negative_counts[f"{label} (junk body) [{fuzzed.backend}]"]
     junk_json = st.recursive(
         st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=50),
         lambda inner: (

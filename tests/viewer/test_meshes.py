@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from server.viewer import load_panda_urdf
+from server.viewer import find_panda_urdf, load_panda_urdf
 
 
 def test_panda_urdf_loads_with_meshes() -> None:
     pytest.importorskip("yourdfpy", reason="the 'meshes' extra (yourdfpy) is not installed")
-    try:
-        import example_robot_data  # noqa: F401
-    except ImportError:
-        pytest.importorskip(
-            "pybullet_data", reason="neither example-robot-data nor pybullet_data is installed"
-        )
+    path, why = find_panda_urdf()
+    if path is None:
+        pytest.skip(f"no Panda URDF with meshes is installed ({why})")
     urdf, reason = load_panda_urdf()
     assert urdf is not None, reason
     # yourdfpy loads a model whose package:// paths it cannot resolve with no geometry at all.
