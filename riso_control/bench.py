@@ -170,10 +170,10 @@ def bench_sim_contact(sim_seconds: float = 60.0) -> list[Figure]:
     layout = random_layout(specs, 1)
     commands = _sweep_commands(Simulator(specs, layout), sim_seconds)
     sim = Simulator(specs, layout)
-    wall = 0.0
+    steps = []
     for command in commands:
         sim.apply(command)
         t0 = time.perf_counter()
         sim.step()
-        wall += time.perf_counter() - t0
-    return [Figure("sim_contact_realtime_factor", len(commands) * sim.config.dt_s / wall, "x")]
+        steps.append(time.perf_counter() - t0)
+    return [Figure("sim_contact_realtime_factor", sim.config.dt_s / statistics.median(steps), "x")]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -25,31 +26,42 @@ POSTGRES_URL = os.environ.get(
 
 
 def _sim() -> list[Figure]:
-    """``Simulator.step`` alone during a simulated participant's whole Shared run (15 objects).
+    """``Simulator.step`` alone, replaying a simulated participant's whole Shared run.
 
-    A study-like mix of free motion and contact; the worst case (constant contact) follows.
+    The commands of one run (15 objects, a study-like mix of free motion and contact) are
+    recorded, then replayed into a fresh simulator three times; the figure is the simulated
+    period over the median step time. The worst case (constant contact) follows.
     """
-    from riso_control.records import WorldEvent
+    from riso_control.records import RobotCommand
     from riso_control.sim import world
     from studies.protocol import load_protocol
     from studies.runner import participant_skill, run_seed, simulate_run
 
-    spent = [0.0, 0]
-    original = world.Simulator.step
+    commands: list[RobotCommand] = []
+    original = world.Simulator.apply
 
-    def timed_step(self: world.Simulator) -> list[WorldEvent]:
-        t0 = time.perf_counter()
-        events = original(self)
-        spent[0] += time.perf_counter() - t0
-        spent[1] += 1
-        return events
+    def recording_apply(self: world.Simulator, cmd: RobotCommand) -> None:
+        commands.append(cmd)
+        original(self, cmd)
 
-    world.Simulator.step = timed_step  # type: ignore[method-assign]
+    protocol = load_protocol()
+    seed = run_seed(1, 0, "shared")
+    world.Simulator.apply = recording_apply  # type: ignore[method-assign]
     try:
-        simulate_run(load_protocol(), "shared", participant_skill(1, 0), run_seed(1, 0, "shared"))
+        simulate_run(protocol, "shared", participant_skill(1, 0), seed)
     finally:
-        world.Simulator.step = original  # type: ignore[method-assign]
-    factor = spent[1] * 0.01 / spent[0]
+        world.Simulator.apply = original  # type: ignore[method-assign]
+    specs = protocol.catalog()
+    layout = world.random_layout(specs, seed)
+    steps: list[float] = []
+    for _ in range(3):
+        sim = world.Simulator(specs, layout)
+        for command in commands:
+            sim.apply(command)
+            t0 = time.perf_counter()
+            sim.step()
+            steps.append(time.perf_counter() - t0)
+    factor = world.SimConfig().dt_s / statistics.median(steps)
     return [Figure("sim_realtime_factor", factor, "x"), *bench_sim_contact()]
 
 

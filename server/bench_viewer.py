@@ -198,9 +198,7 @@ def loop_p99_dev_viewer_ms(duration_s: float = 10.0) -> float:
             backend = ctx.make_backend(protocol, layout)
             config = protocol.controller_config("shared")
 
-            station = Station(
-                backend, Controller(config), trial_timeout_s=protocol.trial_timeout_s
-            )
+            station = Station(backend, Controller(config), trial_timeout_s=protocol.trial_timeout_s)
 
             def load() -> None:
                 ctx.loop.load(run_id, station)

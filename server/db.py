@@ -52,6 +52,12 @@ def make_engine(url: str | sa.URL, *, schema: str | None = None, **kwargs: Any) 
         connect_args["options"] = f"-csearch_path={schema}"
         kwargs["connect_args"] = connect_args
     kwargs.setdefault("pool_pre_ping", True)
+    if sa_url.get_backend_name() == "postgresql":
+        # A database host that vanishes from the network must fail fast (the writer then spools)
+        # rather than hang each attempt for the TCP timeout.
+        connect_args = dict(kwargs.pop("connect_args", {}))
+        connect_args.setdefault("connect_timeout", 3)
+        kwargs["connect_args"] = connect_args
     return sa.create_engine(sa_url, **kwargs)
 
 

@@ -275,7 +275,7 @@ class SampleWriter:
         retry_initial_s: float = 0.05,
         retry_max_s: float = 2.0,
         spool: SampleSpool | None = None,
-        spill_after_s: float = 2.0,
+        spill_after_s: float = 0.5,
     ) -> None:
         if max_queue_rows < 1 or batch_rows < 1:
             raise ValueError("max_queue_rows and batch_rows must be at least 1")

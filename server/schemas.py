@@ -130,6 +130,11 @@ def _finite(values: list[float]) -> list[float]:
 class GamepadFrame(StrictModel):
     """A gamepad snapshot from the console (W3C standard layout)."""
 
+    # Strict types: in lax mode pydantic turned `"seq": "7"`, `"seq": 7.0` or `"axes": ["1", ...]`
+    # into valid input, so a frame the contract calls malformed moved the arm. The console sends
+    # JSON numbers (an integer is a valid float; a string or a boolean is not).
+    model_config = ConfigDict(extra="forbid", strict=True)
+
     type: Literal["gamepad"]
     seq: int = Field(ge=0, le=2**53)
     t_ms: float
@@ -163,10 +168,14 @@ class GamepadFrame(StrictModel):
 class ControlFrame(StrictModel):
     """Console status and commands besides the gamepad: e-stop, tab visibility, pad presence."""
 
+    # Strict for the same reason as GamepadFrame: `"visible": "no"` or `0` must not hide the tab.
+    model_config = ConfigDict(extra="forbid", strict=True)
+
     type: Literal["estop", "status", "ping"]
     visible: bool | None = None
     gamepad_connected: bool | None = None
-    t_ms: float | None = None
+    # Echoed in the pong: NaN or Infinity would make the reply invalid JSON for the browser.
+    t_ms: float | None = Field(default=None, allow_inf_nan=False)
 
 
 class BeliefPublic(BaseModel):
@@ -201,9 +210,7 @@ class StateMessage(BaseModel):
 
 
 class EstopRequest(StrictModel):
-    # Written to the server log and the event table: a plain name ("dashboard", "api"), so that a
-    # client cannot put control characters or forged log lines there.
-    source: str = Field(default="api", min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.:-]+$")
+    source: str = Field(default="api", max_length=32)
 
 
 class Health(BaseModel):

@@ -205,6 +205,7 @@ class Simulator:
         self._index = {o.spec.name: i for i, o in enumerate(self.objects)}
         self._kin_key: tuple[bytes, float] = (b"", -1.0)
         self._contacts_key: tuple[bytes, float] | None = None
+        self._jac: FloatArray | None = None
         self._table_dirty = True
         self._pad_touch_cache: list[tuple[int, float, FloatArray]] = []
         self._tip_depth = np.zeros(2)
@@ -225,7 +226,7 @@ class Simulator:
             wrench_ext=wrench,
             grasped=self._rigid_obj >= 0,
             tcp_pose=self._tcp,
-            tcp_jacobian=self._jac,
+            tcp_jacobian=self._jacobian(),
         )
 
     def object_views(self) -> list[ObjectView]:
@@ -241,6 +242,16 @@ class Simulator:
             )
             for o in self.objects
         ]
+
+    def _jacobian(self) -> FloatArray:
+        """The TCP Jacobian for the state report, computed once per pose when asked for.
+
+        Like libfranka's model, which computes it on request rather than in the robot's own
+        control cycle.
+        """
+        if self._jac is None:
+            self._tcp, self._jac = kinematics.tcp_jacobian(self.q)
+        return self._jac
 
     def status_of(self, name: str) -> str | None:
         """The status of one object by name (cheaper than building every view)."""
@@ -307,7 +318,8 @@ class Simulator:
         key = (self.q.tobytes(), self.width_m)
         if key != self._kin_key:
             self._kin_key = key
-            self._tcp, self._jac = kinematics.tcp_jacobian(self.q)
+            self._tcp = kinematics.tcp_pose_unchecked(self.q)
+            self._jac = None
             self._grasp_pos = kinematics.grasp_frame_positions(
                 self._tcp, self.width_m, self.config.pads
             )
@@ -401,10 +413,23 @@ class Simulator:
         self._table_top = np.array([self.objects[i].top_z for i in idx])
         self._table_r = np.array([self.objects[i].spec.footprint_radius_m for i in idx])
         self._max_top_z = float(self._table_top.max()) if idx else self.config.scene.table_z_m
+        self._table_list = [
+            (float(x), float(y), float(top), float(r))
+            for (x, y), top, r in zip(
+                self._table_xy.tolist(),
+                self._table_top.tolist(),
+                self._table_r.tolist(),
+                strict=True,
+            )
+        ]
         self._table_dirty = False
 
     def _query_contacts(self) -> None:
-        """For each fingertip and pad: the object it presses on and how deep (one numpy pass)."""
+        """For each fingertip and pad: the object it presses on and how deep.
+
+        Plain Python over a handful of floats: with 15 objects and 4 contact points this is
+        cheaper than numpy's per-call overhead, and most objects are dismissed by height alone.
+        """
         if self._table_dirty:
             self._refresh_table_arrays()
             self._contacts_key = None
@@ -414,38 +439,43 @@ class Simulator:
         self._contacts_key = self._kin_key
         cfg = self.config
         n_pads = cfg.pads.count
-        if float(self._grasp_pos[:, 2].min()) > self._max_top_z + 0.05:
-            # Fast path: the whole hand is well above everything, so nothing touches. This is
-            # where the arm spends most of its time, and it keeps the simulator ≥ 200× real time.
-            self._pad_touch_cache = [(-1, 0.0, np.zeros(2))] * n_pads
-            self._tip_depth = np.zeros(2)
-            return
-        tcp = self._tcp[:3, 3]
-        y_axis = self._tcp[:3, 1]
+        table_z = cfg.scene.table_z_m
+        gp = self._grasp_pos.tolist()
+        tcp = gp[0]
+        y_axis = self._tcp[:3, 1].tolist()
         half = 0.5 * self.width_m + 0.5 * cfg.hand.finger_width_m
-        points = np.empty((2 + n_pads, 3))
-        points[0] = tcp + half * y_axis
-        points[1] = tcp - half * y_axis
-        points[2:] = self._grasp_pos[1:]
-        reach = np.zeros(2 + n_pads)
-        reach[2:] = cfg.pad.active_radius_m
+        tips = [
+            [tcp[i] + half * y_axis[i] for i in range(3)],
+            [tcp[i] - half * y_axis[i] for i in range(3)],
+        ]
+        self._tip_depth = np.array([table_z - tips[0][2], table_z - tips[1][2]])
         self._pad_touch_cache = [(-1, 0.0, np.zeros(2))] * n_pads
-        self._tip_depth = cfg.scene.table_z_m - points[:2, 2]
-        if self._table_idx.size == 0:
+        lowest = min(min(p[2] for p in gp), tips[0][2], tips[1][2])
+        if lowest > self._max_top_z:
+            # The whole hand is above everything: nothing touches (most of the time).
             return
-        rel = points[:, np.newaxis, :2] - self._table_xy[np.newaxis]
-        d2 = np.einsum("pmk,pmk->pm", rel, rel)
-        near = d2 <= (self._table_r[np.newaxis] + reach[:, np.newaxis]) ** 2
-        if not near.any():
-            return
-        depth = np.where(near, self._table_top[np.newaxis] - points[:, 2:3], -np.inf)
-        tips = depth[:2].max(axis=1)
-        self._tip_depth = np.maximum(self._tip_depth, tips)
-        for k in range(n_pads):
-            row = depth[2 + k]
-            j = int(np.argmax(row))
-            if row[j] >= 0.0:
-                self._pad_touch_cache[k] = (int(self._table_idx[j]), float(row[j]), rel[2 + k, j])
+        reach = cfg.pad.active_radius_m
+        tip_depth = self._tip_depth.tolist()
+        best = [(-1, -1.0, 0.0, 0.0)] * n_pads
+        for j, (ox, oy, top, r) in enumerate(self._table_list):
+            if top < lowest:
+                continue
+            for t, tip in enumerate(tips):
+                dx, dy = tip[0] - ox, tip[1] - oy
+                if dx * dx + dy * dy <= r * r and top - tip[2] > tip_depth[t]:
+                    tip_depth[t] = top - tip[2]
+            for k in range(n_pads):
+                pad = gp[1 + k]
+                depth = top - pad[2]
+                if depth < 0.0 or depth <= best[k][1]:
+                    continue
+                dx, dy = pad[0] - ox, pad[1] - oy
+                if dx * dx + dy * dy <= (r + reach) ** 2:
+                    best[k] = (j, depth, dx, dy)
+        self._tip_depth = np.array(tip_depth)
+        for k, (j, depth, dx, dy) in enumerate(best):
+            if j >= 0:
+                self._pad_touch_cache[k] = (int(self._table_idx[j]), depth, np.array([dx, dy]))
 
     def _pad_touch(self, k: int) -> tuple[int, float, FloatArray]:
         """The object pad k presses on: (index, compression [m], xy offset) or (-1, 0, ...)."""

@@ -5,18 +5,13 @@ bound to 127.0.0.1. It runs slower than real time on small machines, so every ti
 is on the robot's clock (``state.time``), never the wall clock. franky-sim does not simulate
 robot errors (its automatic error recovery always succeeds and no reflex is ever raised), so
 the reflex itself is provoked in a fake-robot unit test below; against the simulator the test
-exercises the real recovery command.
+exercises the real recovery command. The ``franky_sim`` fixture is in ``tests/conftest.py``.
 """
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -25,56 +20,6 @@ import pytest
 
 from riso_control.drivers.base import DeviceError, DeviceMissingSDK
 from riso_control.drivers.franka import FrankaArm, FrankaHand, PandaPyArm
-
-ROOT = Path(__file__).resolve().parents[2]
-HOST = "127.0.0.1"
-FCI_PORT = 1337
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex((HOST, port)) == 0
-
-
-@pytest.fixture(scope="module")
-def franky_sim() -> Iterator[str]:
-    pytest.importorskip("franky", reason="franky-control missing: pip install 'riso[franka]'")
-    if _port_open(FCI_PORT):
-        pytest.skip(f"something already listens on {HOST}:{FCI_PORT}; cannot start franky-sim")
-    venv = os.environ.get("RISO_FRANKY_SIM_VENV", str(ROOT / ".cache" / "franky-sim-venv"))
-    try:
-        built = subprocess.run(
-            ["bash", str(ROOT / "scripts" / "franky-sim-venv.sh"), venv],
-            capture_output=True,
-            text=True,
-            timeout=900,
-            check=False,
-        )
-    except subprocess.TimeoutExpired:
-        pytest.skip("building the franky-sim venv took over 15 min (is PyPI reachable?)")
-    if built.returncode != 0:
-        pytest.skip(f"cannot build the franky-sim venv: {built.stderr.strip()[-400:]}")
-    python = built.stdout.strip().splitlines()[-1]
-    proc = subprocess.Popen(
-        [python, "-m", "franky_sim.run_server", "--simulator", "mujoco", "--hostname", HOST],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    deadline = time.monotonic() + 60.0
-    while not _port_open(FCI_PORT):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            out = proc.stdout.read() if proc.stdout else ""
-            pytest.skip(f"franky-sim did not start: {out.strip()[-400:]}")
-        time.sleep(0.2)
-    yield HOST
-    proc.terminate()
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
 
 
 def _wait_robot_time(arm: FrankaArm, t_s: float, wall_timeout_s: float = 5.0) -> float:

@@ -663,7 +663,8 @@ def test_a_run_finished_just_after_an_outage_gets_its_spooled_samples(tmp_path: 
                 sa.select(sa.func.count()).where(models.Sample.run_id == run_id)
             )
         assert stored == n
-        assert finished.input_time_s == pytest.approx((n - 1) * PERIOD_S)
+        # The paper's input time is per object of the run.
+        assert finished.input_time_s == pytest.approx((n - 1) * PERIOD_S / finished.n_objects)
         assert not spool.pending_files()
     finally:
         ctx.close()

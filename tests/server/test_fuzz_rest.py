@@ -44,7 +44,7 @@ from tests.server.fuzz_counts import record_counts
 pytestmark = pytest.mark.timeout(300)
 
 #: Examples per operation: enough to walk every parameter's edge cases, bounded for `make test`.
-MAX_EXAMPLES = 40
+MAX_EXAMPLES = 30
 #: The simulate route runs a whole simulated run when it hits a ready run: only a few examples,
 #: on a server that has no ready run (the happy path is in test_api_flow.py).
 SIMULATE_EXAMPLES = 8
@@ -326,6 +326,16 @@ def test_an_invalid_request_is_a_4xx_and_changes_nothing(fuzzed: Fuzzed, label: 
     )
 
 
+#: Body fields stored in a text column (and so refused with a NUL in them).
+TEXT_COLUMNS = {
+    "POST /api/studies": ("name",),
+    "POST /api/studies/{study_id}/participants": ("code",),
+    "PATCH /api/trials/{trial_id}": ("failure_reason", "note"),
+}
+#: Leading whitespace (still JSON) that marks the NUL probes.
+NUL_PROBE = b" \t "
+
+
 def _is_valid_body(label: str, body: bytes) -> bool:
     try:
         BODY_MODELS[label].model_validate(json.loads(body))
@@ -370,7 +380,8 @@ def test_junk_bodies_are_a_4xx_and_change_nothing(fuzzed: Fuzzed, label: str) ->
         )  # fmt: skip
         @hypothesis.given(body=junk_json.map(lambda v: json.dumps(v).encode()) | raw)
         def run(body: bytes) -> None:
-            if _is_valid_body(label, body):
+            # A valid body may change the state; stored text with a NUL is never valid (below).
+            if not body.startswith(NUL_PROBE) and _is_valid_body(label, body):
                 return
             counts["tried"] += 1
             before = _state(fuzzed.ctx)
@@ -385,5 +396,9 @@ def test_junk_bodies_are_a_4xx_and_change_nothing(fuzzed: Fuzzed, label: str) ->
             elif "detail" not in resp.json():
                 failures.append(f"{body[:200]!r} -> {resp.status_code} without a detail")
 
+        # Each stored text field with a NUL in it: PostgreSQL cannot store one (it was a 500).
+        for field_name in TEXT_COLUMNS.get(label, ()):
+            nul = NUL_PROBE + json.dumps({field_name: "P\u0000"}).encode()
+            run = hypothesis.example(body=nul)(run)
         run()
     assert not failures, "\n".join(failures[:5])

@@ -12,7 +12,10 @@ router = APIRouter(prefix="/estop", tags=["safety"], dependencies=[Admin])
 
 @router.post("")
 def estop(body: EstopRequest, ctx: Ctx) -> dict[str, bool]:
-    ctx.loop.estop(body.source)
+    # Any source latches (an e-stop is never refused for its label), but the label goes into the
+    # server log: one with control characters (a newline forges log lines) is logged escaped.
+    source = body.source if body.source.isprintable() else ascii(body.source)
+    ctx.loop.estop(source)
     return {"estop": True}
 
 

@@ -62,16 +62,30 @@ async def operator_socket(websocket: WebSocket) -> None:
     frames_in_window = 0
     try:
         while True:
-            text = await websocket.receive_text()
+            # Not receive_text(): a binary frame made it raise KeyError('text'), which killed the
+            # socket (and with it the operator's session) instead of getting an error reply.
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                raise WebSocketDisconnect(message.get("code", 1000), message.get("reason"))
             now = time.monotonic()
             if now - window_start >= 1.0:
                 window_start, frames_in_window = now, 0
             frames_in_window += 1
-            if frames_in_window > MAX_FRAMES_PER_S:
-                await websocket.send_text(_error("rate limit: too many frames per second"))
+            text = message.get("text")
+            if not isinstance(text, str):
+                await websocket.send_text(_error("binary frames are not accepted: send JSON text"))
                 continue
-            if len(text) > MAX_FRAME_BYTES:
+            # The limit is in bytes: 4096 characters of non-ASCII text are up to 16 KiB.
+            if len(text) > MAX_FRAME_BYTES or len(text.encode("utf-8")) > MAX_FRAME_BYTES:
                 await websocket.send_text(_error(f"frame larger than {MAX_FRAME_BYTES} bytes"))
+                continue
+            if frames_in_window > MAX_FRAMES_PER_S:
+                # An e-stop is honoured even beyond the rate limit: it can only make the arm
+                # safer, and a console in trouble may well be flooding the socket.
+                if _is_estop(text):
+                    ctx.loop.estop("console")
+                    continue
+                await websocket.send_text(_error("rate limit: too many frames per second"))
                 continue
             reply = _handle_frame(ctx, run_id, text)
             if reply is not None:
@@ -86,6 +100,15 @@ async def operator_socket(websocket: WebSocket) -> None:
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await sender
+
+
+def _is_estop(text: str) -> bool:
+    """Whether a frame (already within the size limit) is a valid ``estop`` frame."""
+    try:
+        data = json.loads(text)
+        return isinstance(data, dict) and ControlFrame.model_validate(data).type == "estop"
+    except (ValueError, RecursionError, ValidationError):
+        return False
 
 
 def _handle_frame(ctx: ServerContext, run_id: int, text: str) -> str | None:
