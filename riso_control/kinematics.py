@@ -230,7 +230,8 @@ def dls_ik(
     weights = np.minimum(np.maximum(room / margin, 0.05), 1.0)
     # Null-space drift toward the home posture keeps the elbow away from the limits:
     # dq = dq0 + W Jᵀ (J W Jᵀ + λ² I)⁻¹ (v − J dq0), one linear solve and no explicit inverse.
-    dq0 = weights * (config.posture_gain * (Q_HOME_RAD - q))
+    # Bounded so that far from home the drift stays gentle (it only ever moves the elbow).
+    dq0 = weights * np.clip(config.posture_gain * (Q_HOME_RAD - q), -0.2, 0.2)
     jjt = (jac * weights) @ jac.T
     jjt[_DIAG6] += config.damping**2
     dq = dq0 + weights * (jac.T @ np.linalg.solve(jjt, twist - jac @ dq0))

@@ -281,7 +281,9 @@ class ControlLoop:
             return None
         if active.status != "running":
             return None
-        if now - sample.arrived_s > self.input_timeout_s:
+        # Judged a period ahead: an input is used only if it will still be fresh at the end of
+        # this period, so the zero command goes out no later than input_timeout_s after it.
+        if now + self.period_s - sample.arrived_s > self.input_timeout_s + 1e-9:
             return None
         c = self.console
         if not (c.visible and c.gamepad_connected and c.connected):

@@ -25,7 +25,14 @@ import numpy as np
 
 from riso_control import kinematics
 from riso_control.catalog import ObjectSpec
-from riso_control.drivers.base import Arm, FloatArray, Gripper, ObjectDetector, PressureRegulator
+from riso_control.drivers.base import (
+    Arm,
+    Device,
+    FloatArray,
+    Gripper,
+    ObjectDetector,
+    PressureRegulator,
+)
 from riso_control.drivers.rig import CameraConfig
 from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
 from riso_control.sim.world import Placement, SceneGeometry
@@ -314,7 +321,7 @@ def hardware_backend(rig_path: Path | None, specs: tuple[ObjectSpec, ...]) -> Ri
     detector: ObjectDetector | None = None
     if rig.camera is not None:
         detector = _realsense_detector(rig.camera, specs, arm)
-    connected: list[Arm | Gripper | PressureRegulator | ObjectDetector] = []
+    connected: list[Device] = []
     try:
         for device in (arm, hand, pressure, detector):
             if device is not None:
@@ -326,10 +333,10 @@ def hardware_backend(rig_path: Path | None, specs: tuple[ObjectSpec, ...]) -> Ri
     except BaseException:
         # The arm's controller takes one client at a time: a connection left open by a failed
         # start-up would make every later attempt hang.
-        for device in reversed(connected):
+        for opened in reversed(connected):
             try:
-                device.close()
+                opened.close()
             except Exception:
-                log.exception("closing %s failed", getattr(device, "name", device))
+                log.exception("closing %s failed", getattr(opened, "name", opened))
         raise
     return backend

@@ -245,6 +245,19 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
         # second the stick was held, less what franky-sim runs slower than real time.
         assert body["metrics"]["input_time_s"] * body["n_objects"] > 0.3
 
+        # The participant's second run drives the same rig: its connection is kept, not made
+        # again (the arm's controller takes one client at a time; a second would hang).
+        second = api.post(f"/api/participants/{p2['id']}/runs", json={"condition": "shared"})
+        assert second.status_code == 201, second.text
+        started = api.post(f"/api/runs/{second.json()['id']}/start", timeout=15.0)
+        assert started.status_code == 200, started.text
+        state_url = f"/api/runs/{second.json()['id']}/state"
+        wait_until(lambda: api.get(state_url).json()["run_status"] == "running", "run 2 running")
+        state = api.get(state_url).json()
+        assert state["mode"] == "shared" and state["t_s"] > 0.0
+        assert {o["name"] for o in state["objects"]} == {p["name"] for p in second.json()["layout"]}
+        assert api.post(f"/api/runs/{second.json()['id']}/abort").json()["status"] == "aborted"
+
     with sqlite3.connect(data_dir / "riso.sqlite3") as db:
         (n_samples,) = db.execute(
             "SELECT count(*) FROM samples WHERE run_id = ?", (run["id"],)

@@ -105,13 +105,13 @@ def test_fresh_input_drives_and_stale_input_is_zeroed_by_the_watchdog(rig: LoopR
     tick = _tick(rig)
     assert tick.record.a[0] > 0.1 and tick.record.input_active
     assert rig.loop.view.input_fresh and rig.loop.view.seq == 1
-    # Still driving just inside the timeout, though no new snapshot came...
-    while rig.clock() + PERIOD_S - arrived_s <= TIMEOUT_S - 1e-9:
+    # Still driving while the snapshot stays fresh through the tick's period...
+    while rig.clock() + 2 * PERIOD_S - arrived_s <= TIMEOUT_S + 1e-9:
         tick = _tick(rig)
         assert tick.record.a[0] > 0.1
-    # ...and stopped once the snapshot is older than the timeout.
+    # ...and stopped by the time the snapshot is TIMEOUT_S old, never later.
     tick = _tick(rig)
-    assert rig.clock() - arrived_s > TIMEOUT_S
+    assert TIMEOUT_S - PERIOD_S < rig.clock() - arrived_s <= TIMEOUT_S + 1e-9
     assert list(tick.record.a) == [0.0, 0.0, 0.0]
     assert not tick.record.input_active
     assert not rig.loop.view.input_fresh

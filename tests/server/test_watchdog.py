@@ -157,8 +157,9 @@ def test_the_arm_stops_within_250_ms_of_the_last_input(running: RunningLoop) -> 
     stop = first_stop_after(sent, last_input_s)
     latency_s = stop.t_s - last_input_s
     log.warning("simulator: zero command %.1f ms after the last input", latency_s * 1e3)
-    # It kept driving until the input was older than the timeout, and not a period longer.
-    assert TIMEOUT_S < latency_s <= TIMEOUT_S + PERIOD_S + JITTER_S, latency_s
+    # It kept driving while the input was fresh, and the zero command went out no later than
+    # the timeout after the last input (up to the thread's scheduling jitter).
+    assert TIMEOUT_S - 2 * PERIOD_S < latency_s <= TIMEOUT_S + JITTER_S, latency_s
 
 
 @pytest.mark.timeout(30)
@@ -308,7 +309,7 @@ def test_the_rig_stops_within_250_ms_of_the_last_input_on_the_robot_clock(
         command_latency_s * 1e3,
         rest_latency_s * 1e3,
     )
-    assert TIMEOUT_S < command_latency_s <= TIMEOUT_S + PERIOD_S + JITTER_S, command_latency_s
+    assert TIMEOUT_S - 2 * PERIOD_S < command_latency_s <= TIMEOUT_S + JITTER_S, command_latency_s
     # Commanded to stop, the arm brakes to rest, and stays there (every later tick is at rest).
     assert rest_latency_s <= command_latency_s + BRAKING_S, rest_latency_s
     assert after[-1].measured_norm_radps < 0.1 * AT_REST_RADPS
