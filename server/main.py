@@ -68,7 +68,15 @@ def serve(
     gc.collect()
     gc.freeze()
     try:
-        uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
+        # A frame larger than this is refused by the protocol layer before it is read whole
+        # (the operator socket's own limit is 4 KiB; uvicorn's default would be 16 MiB).
+        uvicorn.run(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level="warning",
+            ws_max_size=65_536,
+        )
     finally:
         ctx.close()
     return 0
