@@ -18,7 +18,7 @@ from riso_control.controller import Controller, ControllerConfig
 from riso_control.sim.world import Placement, Simulator, random_layout
 from riso_control.station import Backend, SimBackend, Station
 from server.config import Settings
-from server.db import make_engine, make_session_factory, upgrade_to_head
+from server.db import make_engine, make_session_factory, upgrade_to_head, writing_engine
 from server.loop import ControlLoop
 from server.recording import DbWorker
 from server.sample_writer import SampleWriter
@@ -114,7 +114,7 @@ def build_context(settings: Settings, *, start_loop: bool = True) -> ServerConte
     spool = FileSpool(settings.data_dir / "spool")
     writer = SampleWriter(engine, spool=spool)
     replayer = SpoolReplayer(spool, writer, engine)
-    db = DbWorker(sessions)
+    db = DbWorker(make_session_factory(writing_engine(engine)))
     admin = resolve_admin_token(env_token=settings.admin_token, data_dir=settings.data_dir)
     protocol = load_protocol("riso-2023")
     loop = ControlLoop(

@@ -87,9 +87,22 @@ def _make_sqlite_engine(url: sa.URL, **kwargs: Any) -> sa.Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: sa.Connection) -> None:
-        connection.exec_driver_sql("BEGIN")
+        # A transaction that reads and then writes must take the write lock up front: a
+        # deferred one that read before another thread committed cannot upgrade its snapshot
+        # and fails at once with "database is locked", whatever busy_timeout says. Writers ask
+        # for that with the execution option ``sqlite_begin="IMMEDIATE"`` (see writing_engine).
+        mode = connection.get_execution_options().get("sqlite_begin", "")
+        connection.exec_driver_sql("BEGIN IMMEDIATE" if mode == "IMMEDIATE" else "BEGIN")
 
     return engine
+
+
+def writing_engine(engine: sa.Engine) -> sa.Engine:
+    """The same engine (and pool) for transactions that will write: on SQLite they begin
+    IMMEDIATE, so a read-then-write transaction never fails on a stale snapshot."""
+    if engine.dialect.name != "sqlite":
+        return engine
+    return engine.execution_options(sqlite_begin="IMMEDIATE")
 
 
 def make_session_factory(engine: sa.Engine) -> sessionmaker[Session]:

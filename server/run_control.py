@@ -104,6 +104,9 @@ def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
 
 
 def _finalise(ctx: ServerContext, session: Session, run: models.Run, *, status: str) -> None:
+    # Release this request's transaction before waiting on the writer threads: on SQLite a
+    # writing request holds the database's write lock, and they need it to finish.
+    session.commit()
     # Everything the run wrote must be durable before its metrics are computed from it.
     ctx.writer.flush(30.0)
     ctx.db.flush(30.0)
@@ -133,6 +136,8 @@ def finish_run(
 ) -> None:
     if run.status != "running":
         raise crud.Conflict(f"run {run.id} is {run.status}, not running")
+    # The loop's last trial writes need the database: do not hold its lock while waiting.
+    session.commit()
     if ctx.loop.active_run_id == run.id:
         ctx.loop.call(lambda: ctx.loop.end_recording("run_aborted" if abort else "run_finished"))
     _finalise(ctx, session, run, status="aborted" if abort else "finished")

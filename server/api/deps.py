@@ -10,6 +10,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from server.context import ServerContext
+from server.db import writing_engine
 from server.security import tokens_equal
 
 _bearer = HTTPBearer(auto_error=False, description="the admin token")
@@ -23,8 +24,14 @@ def get_context(request: Request) -> ServerContext:
 Ctx = Annotated[ServerContext, Depends(get_context)]
 
 
-def get_session(ctx: Ctx) -> Iterator[Session]:
-    with ctx.sessions() as session:
+_WRITES = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+def get_session(ctx: Ctx, request: Request) -> Iterator[Session]:
+    # Requests that change things read first and then write: on SQLite their transactions
+    # take the write lock when they begin (server.db.writing_engine).
+    bind = writing_engine(ctx.engine) if request.method in _WRITES else ctx.engine
+    with ctx.sessions(bind=bind) as session:
         yield session
 
 
