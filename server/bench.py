@@ -101,11 +101,38 @@ def _export() -> list[Figure]:
     ]
 
 
+def machine_sleep_baseline(seconds: float = 10.0, period_s: float = 0.01) -> tuple[float, float]:
+    """p99 lateness [ms] and overruns per minute of a bare ``time.sleep`` loop at ``period_s``.
+
+    Nothing but the clock and the scheduler: what this machine allows any 100 Hz loop before our
+    code runs. On a virtual machine whose vCPUs the host deschedules, this alone misses 2 ms.
+    """
+    devs: list[float] = []
+    overruns = 0
+    next_s = time.monotonic()
+    end_s = next_s + seconds
+    while next_s < end_s:
+        now = time.monotonic()
+        if now < next_s:
+            time.sleep(next_s - now)
+            now = time.monotonic()
+        devs.append(now - next_s)
+        if now - next_s > period_s:
+            overruns += 1
+            next_s = now
+        next_s += period_s
+    devs.sort()
+    return devs[int(0.99 * (len(devs) - 1))] * 1e3, overruns * 60.0 / seconds
+
+
 def _loop() -> list[Figure]:
     from server.bench_loop import bench_loop
 
+    base_p99_ms, base_overruns = machine_sleep_baseline()
     r = bench_loop()
     return [
+        Figure("machine_sleep_p99_dev_ms", base_p99_ms, "ms"),
+        Figure("machine_sleep_overruns_per_min", base_overruns, "1/min"),
         Figure("loop_p99_dev_ms", r["loop_p99_dev_ms"], "ms"),
         Figure("loop_overruns_per_min", r["loop_overruns_per_min"], "1/min"),
         Figure("input_latency_p99_ms", r["input_latency_p99_ms"], "ms"),
@@ -132,8 +159,9 @@ GROUPS: list[tuple[str, tuple[str, ...], Callable[[], list[Figure]]]] = [
     ("study", ("study_10_s", "study_10_realtime_factor", "study_10_ticks"), _study),
     ("db", ("sqlite_samples_per_s", "postgres_samples_per_s"), _db),
     ("export", ("export_1m_samples_s", "export_1m_samples_peak_mb"), _export),
-    ("loop", ("loop_p99_dev_ms", "loop_overruns_per_min", "input_latency_p99_ms",
-              "input_latency_median_ms", "loop_p99_dev_load_ms"), _loop),
+    ("loop", ("machine_sleep_p99_dev_ms", "machine_sleep_overruns_per_min", "loop_p99_dev_ms",
+              "loop_overruns_per_min", "input_latency_p99_ms", "input_latency_median_ms",
+              "loop_p99_dev_load_ms"), _loop),
     ("viewer", ("viser_fps", "loop_p99_dev_viewer_ms"), _viewer),
 ]  # fmt: skip
 

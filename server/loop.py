@@ -165,8 +165,12 @@ class ControlLoop:
             if deviation > self.period_s:
                 # A whole period late: count it, skip the missed slots rather than bunching up.
                 self.stats.overruns += 1
-                if now - self._last_overrun_log_s > 1.0:
-                    log.warning(
+                if now - self._last_overrun_log_s > 10.0:
+                    # Counted always; said out loud only while a run is being recorded (that is
+                    # when a late tick matters), and at most every 10 s.
+                    recording = self._active is not None and self._active.recorder is not None
+                    log.log(
+                        logging.WARNING if recording else logging.DEBUG,
                         "control loop overrun: %.1f ms late (%d overruns so far)",
                         deviation * 1e3,
                         self.stats.overruns,
