@@ -311,6 +311,23 @@ def _kill_mid_run(served: Served, operator: Operator, db_path: Path, run_id: int
 
 
 @pytest.mark.timeout(300)
+def _new_run(ctx: Any, study_name: str) -> int:
+    """A study with one participant and their first run, straight through the data layer."""
+    protocol = ctx.protocol("riso-2023")
+    with ctx.sessions() as session:
+        study = crud.create_study(session, name=study_name, protocol=protocol)
+        participant = crud.create_participant(session, study=study, code="P01", protocol=protocol)
+        run, _token = crud.create_run(
+            session,
+            participant=participant,
+            condition=participant.condition_order[0],
+            protocol=protocol,
+            seed=SEED,
+        )
+        session.commit()
+        return int(run.id)
+
+
 def test_kill_9_mid_run_loses_under_half_a_second_and_no_trial(tmp_path: Path) -> None:
     data_dir = tmp_path / "data"
     data_dir.mkdir()
@@ -521,21 +538,7 @@ def test_samples_spool_through_a_postgres_outage_none_lost_none_doubled(
     )
     ctx = build_context(settings)
     try:
-        protocol = ctx.protocol("riso-2023")
-        with ctx.sessions() as session:
-            study = crud.create_study(session, name="outage", protocol=protocol)
-            participant = crud.create_participant(
-                session, study=study, code="P01", protocol=protocol
-            )
-            run, _token = crud.create_run(
-                session,
-                participant=participant,
-                condition=participant.condition_order[0],
-                protocol=protocol,
-                seed=SEED,
-            )
-            session.commit()
-            run_id = run.id
+        run_id = _new_run(ctx, "outage")
 
         # Count the ticks the loop records for this run: the samples that must all arrive.
         recorded = [0]
@@ -635,21 +638,8 @@ def test_a_run_finished_just_after_an_outage_gets_its_spooled_samples(tmp_path: 
         assert ctx.replayer is not None
         # Only the finish may replay here: the replayer's own thread would do it in 2 s anyway.
         ctx.replayer.stop()
-        protocol = ctx.protocol("riso-2023")
+        run_id = _new_run(ctx, "spooled")
         with ctx.sessions() as session:
-            study = crud.create_study(session, name="spooled", protocol=protocol)
-            participant = crud.create_participant(
-                session, study=study, code="P01", protocol=protocol
-            )
-            run, _token = crud.create_run(
-                session,
-                participant=participant,
-                condition=participant.condition_order[0],
-                protocol=protocol,
-                seed=SEED,
-            )
-            session.commit()
-            run_id = run.id
             run_control.start_run(ctx, session, crud.get_run(session, run_id=run_id))
         # 3 s of an operator pushing the arm along x at 0.1 m/s, all of it spooled.
         n = 300
