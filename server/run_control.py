@@ -39,6 +39,12 @@ def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
     study = run.participant.study
     protocol = ctx.protocol(study.protocol)
     config = protocol.controller_config(run.condition)
+    if ctx.settings.backend == "hardware" and ctx.settings.rig is not None:
+        from riso_control.drivers.hardware import rig_controller_config
+        from riso_control.drivers.rig import load_rig
+
+        # The rig's speed limits bound the controller (they can only slow it down).
+        config = rig_controller_config(config, load_rig(ctx.settings.rig))
     try:
         backend = ctx.make_backend(protocol, layout_from_json(run.layout))
     except (DeviceError, ValueError) as exc:

@@ -18,13 +18,14 @@ import logging
 import math
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from riso_control import kinematics
 from riso_control.catalog import ObjectSpec
+from riso_control.controller import ControllerConfig
 from riso_control.drivers.base import (
     Arm,
     Device,
@@ -33,7 +34,7 @@ from riso_control.drivers.base import (
     ObjectDetector,
     PressureRegulator,
 )
-from riso_control.drivers.rig import CameraConfig
+from riso_control.drivers.rig import CameraConfig, RigConfig
 from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
 from riso_control.sim.world import Placement, SceneGeometry
 
@@ -340,3 +341,25 @@ def hardware_backend(rig_path: Path | None, specs: tuple[ObjectSpec, ...]) -> Ri
                 log.exception("closing %s failed", getattr(opened, "name", opened))
         raise
     return backend
+
+
+def rig_controller_config(config: ControllerConfig, rig: RigConfig) -> ControllerConfig:
+    """The controller settings tightened to the rig's own limits from ``rig.toml``.
+
+    The rig can only make the controller slower, never faster: the TCP speed cap (and the
+    robot's share of it) is the lower of the two, and the orientation correction is capped so
+    that it never asks for more than the rig's rotation limit.
+    """
+    if rig.robot is None:
+        return config
+    speed = min(config.envelope.max_speed_mps, rig.robot.max_speed_mps)
+    envelope = replace(config.envelope, max_speed_mps=speed)
+    # The orientation hold turns small errors at this gain; bound it by the rig's rotation
+    # limit for a 0.25 rad error (far more than the hold ever sees).
+    gain = min(config.orientation_gain_per_s, rig.robot.max_rotation_radps / 0.25)
+    return replace(
+        config,
+        envelope=envelope,
+        assist_max_speed_mps=min(config.assist_max_speed_mps, speed),
+        orientation_gain_per_s=gain,
+    )
