@@ -62,19 +62,8 @@ class LiveServer:
         return dict(run.json())
 
     def finish(self, run_id: int) -> None:
-        """Finish a running run, retrying once on SQLite's "database is locked".
-
-        ``run_control._finalise`` reads in a transaction begun before it flushes the sample
-        writer, so on SQLite its first write can hit a stale WAL snapshot (SQLITE_BUSY at once,
-        whatever the busy timeout). The second attempt starts a fresh transaction.
-        """
-        for _ in range(3):
-            response = self.api.post(f"/api/runs/{run_id}/finish")
-            if response.status_code < 500:
-                response.raise_for_status()
-                return
-            time.sleep(0.2)
-        response.raise_for_status()
+        """Finish a running run."""
+        self.api.post(f"/api/runs/{run_id}/finish").raise_for_status()
 
 
 def _free_port() -> int:

@@ -46,7 +46,14 @@ def test_dashboard_runs_a_simulated_study_and_shows_results(
     assert rows.count() == 15
 
     _simulate(page)
-    assert page.locator("#trials tbody tr").count() == 15
+    # One row per attempt: usually one per object, but a retried pile or a given-up attempt
+    # changes the count, so the page must show exactly the trials the server recorded.
+    study_id = live_server.api.get("/api/studies").json()[-1]["id"]
+    roster = live_server.api.get(f"/api/studies/{study_id}/participants").json()
+    run_id = next(p for p in roster if p["code"] == "P01")["runs"][-1]
+    trials = live_server.api.get(f"/api/runs/{run_id}").json()["trials"]
+    assert len(trials) >= 10
+    assert page.locator("#trials tbody tr").count() == len(trials)
 
     # The paired analysis needs both of P01's runs: create and simulate the second one too.
     p01.get_by_role("button", name="run").click()
