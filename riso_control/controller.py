@@ -17,6 +17,7 @@ import numpy.typing as npt
 
 from riso_control import intent, kinematics
 from riso_control.input_mapping import OperatorCommand
+from riso_control.physics import PadParams
 from riso_control.records import FingerAction, ObjectView, RobotCommand, RobotState
 from riso_control.safety import EnvelopeFlags, SafetyEnvelope
 
@@ -57,7 +58,7 @@ class ControllerConfig:
     #: to grip), reaching is over: the robot stops pulling toward the objects on the table and
     #: the operator carries the object alone (α = 1) until it is released.
     assist_while_holding: bool = False
-    grip_threshold_psi: float = -1.0
+    grip_threshold_psi: float = PadParams().grip_threshold_psi
     forget_rate: float = 0.002
     belief_floor: float = 1e-6
     #: Prior weight of each grasp type (rigid, soft_1, soft_2) for objects of unknown kind.

@@ -201,9 +201,21 @@ class IKConfig:
 
 def tcp_jacobian(q: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
     """The TCP pose (4, 4) and the Jacobian (6, 7) of the TCP origin, base frame."""
-    f = _frames(np.asarray(q, dtype=np.float64))
-    tcp = f[7] @ _FLANGE_TO_TCP
-    return tcp, _jacobian_from_frames(f, tcp[:3, 3])
+    f, tcp = tcp_frames(np.asarray(q, dtype=np.float64))
+    return tcp, tcp_jacobian_from_frames(f, tcp)
+
+
+def tcp_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The link frames (8, 4, 4) and the TCP pose (4, 4) for a (7,) float64 array the caller
+    vouches for; keep the frames to get the Jacobian later without redoing the chain."""
+    f = _frames(q)
+    tcp: FloatArray = f[7] @ _FLANGE_TO_TCP
+    return f, tcp
+
+
+def tcp_jacobian_from_frames(frames_: FloatArray, tcp: FloatArray) -> FloatArray:
+    """The TCP Jacobian (6, 7) from the frames and pose :func:`tcp_frames` returned."""
+    return _jacobian_from_frames(frames_, tcp[:3, 3])
 
 
 def dls_ik(
@@ -241,14 +253,4 @@ def dls_ik(
         dq /= scale
     # Never step past a position limit.
     result: FloatArray = np.minimum(np.maximum(dq, (Q_MIN_RAD - q) / dt_s), (Q_MAX_RAD - q) / dt_s)
-    return result
-
-
-def tcp_pose_unchecked(q: FloatArray) -> FloatArray:
-    """``tcp_pose`` for a (7,) float64 array the caller vouches for (the simulator's hot path)."""
-    links = _link_transforms(q)
-    acc = links[0]
-    for i in range(1, 8):
-        acc = acc @ links[i]
-    result: FloatArray = acc @ _FLANGE_TO_TCP
     return result

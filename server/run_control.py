@@ -121,9 +121,8 @@ def _finalise(ctx: ServerContext, session: Session, run: models.Run, *, status: 
         # replayer only looks every few seconds: a run finished just after the database came
         # back would get its metrics from part of its samples.
         ctx.replayer.replay_once()
-    # A new transaction, so that the metrics see every sample just flushed (a SQLite transaction
-    # keeps the snapshot of its first read) and the writes below do not fail on a stale snapshot.
-    session.commit()
+    # The transaction ended above, so the next read begins a new one that sees every sample
+    # just flushed (a SQLite transaction keeps the snapshot of its first read).
     session.expire_all()
     metrics = run_metrics_from_samples(session, run.id, run.n_objects)
     run = crud.get_run(session, run_id=run.id)
@@ -142,8 +141,6 @@ def finish_run(
 ) -> None:
     if run.status != "running":
         raise crud.Conflict(f"run {run.id} is {run.status}, not running")
-    # The loop's last trial writes need the database: do not hold its lock while waiting.
-    session.commit()
     if ctx.loop.active_run_id == run.id:
         ctx.loop.call(lambda: ctx.loop.end_recording("run_aborted" if abort else "run_finished"))
     _finalise(ctx, session, run, status="aborted" if abort else "finished")

@@ -35,6 +35,7 @@ from riso_control.drivers.base import (
     PressureRegulator,
 )
 from riso_control.drivers.rig import CameraConfig, RigConfig
+from riso_control.physics import PadParams
 from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
 from riso_control.sim.world import Placement, SceneGeometry
 
@@ -69,7 +70,7 @@ class RigBackend:
     detector: ObjectDetector | None = None
     dt_s: float = 0.01
     scene: SceneGeometry = field(default_factory=SceneGeometry)
-    grip_threshold_psi: float = -1.0
+    grip_threshold_psi: float = PadParams().grip_threshold_psi
     _objects: list[ObjectView] = field(default_factory=list)
     _grasp: _Grasp | None = None
     _last_finger: str = "open"

@@ -206,6 +206,7 @@ class Simulator:
         self._kin_key: tuple[bytes, float] = (b"", -1.0)
         self._contacts_key: tuple[bytes, float] | None = None
         self._jac: FloatArray | None = None
+        self._frames = np.zeros((8, 4, 4))
         self._table_dirty = True
         self._pad_touch_cache: list[tuple[int, float, FloatArray]] = []
         self._tip_depth = np.zeros(2)
@@ -250,7 +251,7 @@ class Simulator:
         control cycle.
         """
         if self._jac is None:
-            self._tcp, self._jac = kinematics.tcp_jacobian(self.q)
+            self._jac = kinematics.tcp_jacobian_from_frames(self._frames, self._tcp)
         return self._jac
 
     def status_of(self, name: str) -> str | None:
@@ -318,7 +319,7 @@ class Simulator:
         key = (self.q.tobytes(), self.width_m)
         if key != self._kin_key:
             self._kin_key = key
-            self._tcp = kinematics.tcp_pose_unchecked(self.q)
+            self._frames, self._tcp = kinematics.tcp_frames(self.q)
             self._jac = None
             self._grasp_pos = kinematics.grasp_frame_positions(
                 self._tcp, self.width_m, self.config.pads
@@ -404,24 +405,15 @@ class Simulator:
                 o.offset[2] = o.z - self._grasp_pos[0, 2]
 
     def _refresh_table_arrays(self) -> None:
-        """Cache the resting objects' footprints as arrays for the per-step contact queries."""
-        idx = [i for i, o in enumerate(self.objects) if o.status == "table" and not o.falling]
-        self._table_idx = np.array(idx, dtype=np.intp)
-        self._table_xy = np.array([[self.objects[i].x, self.objects[i].y] for i in idx]).reshape(
-            -1, 2
-        )
-        self._table_top = np.array([self.objects[i].top_z for i in idx])
-        self._table_r = np.array([self.objects[i].spec.footprint_radius_m for i in idx])
-        self._max_top_z = float(self._table_top.max()) if idx else self.config.scene.table_z_m
+        """Cache the resting objects' footprints for the per-step contact queries:
+        (object index, x, y, top z, footprint radius), plain floats."""
         self._table_list = [
-            (float(x), float(y), float(top), float(r))
-            for (x, y), top, r in zip(
-                self._table_xy.tolist(),
-                self._table_top.tolist(),
-                self._table_r.tolist(),
-                strict=True,
-            )
+            (i, o.x, o.y, o.top_z, o.spec.footprint_radius_m)
+            for i, o in enumerate(self.objects)
+            if o.status == "table" and not o.falling
         ]
+        tops = [entry[3] for entry in self._table_list]
+        self._max_top_z = max(tops, default=self.config.scene.table_z_m)
         self._table_dirty = False
 
     def _query_contacts(self) -> None:
@@ -457,7 +449,7 @@ class Simulator:
         reach = cfg.pad.active_radius_m
         tip_depth = self._tip_depth.tolist()
         best = [(-1, -1.0, 0.0, 0.0)] * n_pads
-        for j, (ox, oy, top, r) in enumerate(self._table_list):
+        for i, ox, oy, top, r in self._table_list:
             if top < lowest:
                 continue
             for t, tip in enumerate(tips):
@@ -471,11 +463,11 @@ class Simulator:
                     continue
                 dx, dy = pad[0] - ox, pad[1] - oy
                 if dx * dx + dy * dy <= (r + reach) ** 2:
-                    best[k] = (j, depth, dx, dy)
+                    best[k] = (i, depth, dx, dy)
         self._tip_depth = np.array(tip_depth)
-        for k, (j, depth, dx, dy) in enumerate(best):
-            if j >= 0:
-                self._pad_touch_cache[k] = (int(self._table_idx[j]), depth, np.array([dx, dy]))
+        for k, (i, depth, dx, dy) in enumerate(best):
+            if i >= 0:
+                self._pad_touch_cache[k] = (i, depth, np.array([dx, dy]))
 
     def _pad_touch(self, k: int) -> tuple[int, float, FloatArray]:
         """The object pad k presses on: (index, compression [m], xy offset) or (-1, 0, ...)."""
