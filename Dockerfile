@@ -13,7 +13,7 @@ ENV PYTHONUNBUFFERED=1 \
 
 WORKDIR /app
 COPY . /app
-# Installed in place (--editable): server/app.py and server/db.py find web/ and migrations/ beside
+# Installed in place (--editable): server/app.py and server/db/engine.py find web/ and migrations/ beside
 # the packages in this source tree, and a plain `pip install .` copies only the packages into
 # site-packages, so the server would start without its pages and fail to migrate. The bytecode is
 # compiled here because the server's user cannot write to /app.
@@ -28,8 +28,9 @@ RUN useradd --system --uid 10001 --user-group --create-home riso \
 USER riso
 VOLUME /data
 
-# 8000: console, dashboard and API. 8080: the viser 3D view, which has no authentication.
-EXPOSE 8000 8080
+# 8000: console, dashboard and API. 8001: the 3D view's own origin (behind the same tokens).
+# viser's own process listens on the container's loopback only: nothing of it is exposed.
+EXPOSE 8000 8001
 
 HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('RISO_PORT', '8000') + '/api/health', timeout=4)"]

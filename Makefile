@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint bench clean
+.PHONY: install run test test-markers lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,9 +17,28 @@ install: $(STAMP)
 run: install
 	$(BIN)/riso serve
 
+# Random order (pytest-randomly, named with -p so a missing plugin fails instead of running in
+# file order); the seed is printed at the end: `--randomly-seed=N` replays that order.
+PYTEST := $(BIN)/python -m pytest -p randomly -q -rs
+# The markers registered in pyproject.toml, each a device family or service.
+MARKERS = $(shell $(BIN)/python -c "import tomllib; print(' '.join(m.split(':')[0] for m in tomllib.load(open('pyproject.toml', 'rb'))['tool']['pytest']['ini_options']['markers']))")
+
 test: install
 	bash scripts/test-prereqs.sh
-	$(BIN)/python -m pytest -q -rs
+	$(PYTEST)
+
+# Each marker's tests on their own (`pytest -m franky_sim` must not lean on what other tests
+# left behind), every marker run even after a failure. pytest exits 5 when a marker selects
+# nothing: said, not failed.
+test-markers: install
+	bash scripts/test-prereqs.sh
+	@failed=""; for marker in $(MARKERS); do \
+		echo "== pytest -m $$marker"; \
+		$(PYTEST) -m $$marker; rc=$$?; \
+		if [ $$rc -eq 5 ]; then echo "== no test carries the marker $$marker"; \
+		elif [ $$rc -ne 0 ]; then failed="$$failed $$marker"; fi; \
+	done; \
+	if [ -n "$$failed" ]; then echo "== failed markers:$$failed"; exit 1; fi
 
 lint: install
 	$(BIN)/ruff check riso_control server studies tests

@@ -1,7 +1,7 @@
-"""Alembic environment: runs migrations for `server.models.Base.metadata`.
+"""Alembic environment: runs migrations for `server.db.models.Base.metadata`.
 
 The URL comes from, in order: a connection handed over in ``config.attributes["connection"]``
-(``server.db.upgrade_to_head``), the config's ``sqlalchemy.url``, else the server's settings
+(``server.db.engine.upgrade_to_head``), the config's ``sqlalchemy.url``, else the server's settings
 (``RISO_DATABASE_URL`` or the SQLite file in ``RISO_DATA_DIR``).
 """
 
@@ -13,8 +13,8 @@ import sqlalchemy as sa
 from alembic import context
 
 from server.config import get_settings
-from server.db import make_engine
-from server.models import Base
+from server.db.engine import make_engine
+from server.db.models import Base
 
 config = context.config
 if config.config_file_name is not None:

@@ -27,6 +27,9 @@ BUTTON_LB, BUTTON_RB, BUTTON_LT, BUTTON_RT = 4, 5, 6, 7
 BUTTON_BACK, BUTTON_START = 8, 9
 
 
+_RELEASED = (0.0,) * N_BUTTONS
+
+
 class SnapshotError(ValueError):
     """A gamepad snapshot is malformed: wrong counts, non-numbers, or values out of range."""
 
@@ -37,14 +40,29 @@ class GamepadSnapshot:
 
     axes: tuple[float, ...]
     buttons: tuple[float, ...]
+    #: Presses (rising edges) per button since the previous snapshot applied, counted by the
+    #: source itself, or ``None`` when the source reports levels only. A press and release
+    #: that both fall between two snapshots leave ``buttons`` unchanged; the count keeps them,
+    #: so a tap is one step however late or sparse the snapshots arrive.
+    presses: tuple[int, ...] | None = None
 
     @staticmethod
     def neutral() -> GamepadSnapshot:
         return GamepadSnapshot((0.0,) * N_AXES, (0.0,) * N_BUTTONS)
 
     @staticmethod
-    def parse(axes: Sequence[object], buttons: Sequence[object]) -> GamepadSnapshot:
-        """Validate raw values; raise ``SnapshotError`` (and change nothing) on bad input."""
+    def parse(
+        axes: Sequence[object],
+        buttons: Sequence[object],
+        presses: Sequence[object] | None = None,
+    ) -> GamepadSnapshot:
+        """Validate raw values; raise ``SnapshotError`` (and change nothing) on bad input.
+
+        Args:
+            axes: 4 stick values in -1..1.
+            buttons: 17 button values in 0..1.
+            presses: optional 17 non-negative integer press counts (see ``presses``).
+        """
         if len(axes) != N_AXES or len(buttons) != N_BUTTONS:
             raise SnapshotError(f"need {N_AXES} axes and {N_BUTTONS} buttons")
         out_axes: list[float] = []
@@ -61,7 +79,17 @@ class GamepadSnapshot:
             if not isinstance(v, int | float) or not math.isfinite(v) or not 0.0 <= v <= 1.0:
                 raise SnapshotError("buttons must be numbers in 0..1")
             out_buttons.append(float(v))
-        return GamepadSnapshot(tuple(out_axes), tuple(out_buttons))
+        out_presses: tuple[int, ...] | None = None
+        if presses is not None:
+            if len(presses) != N_BUTTONS:
+                raise SnapshotError(f"need {N_BUTTONS} press counts")
+            counts: list[int] = []
+            for v in presses:
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    raise SnapshotError("press counts must be non-negative integers")
+                counts.append(v)
+            out_presses = tuple(counts)
+        return GamepadSnapshot(tuple(out_axes), tuple(out_buttons), out_presses)
 
 
 @dataclass(frozen=True)
@@ -77,10 +105,14 @@ class OperatorCommand:
     close: bool = False
     open: bool = False
     estop: bool = False
+    #: The operator's console is connected and this input is fresh. A released stick is fresh
+    #: input of zero (the robot may keep assisting); stale or missing input is not (``idle``).
+    fresh: bool = True
 
     @staticmethod
     def idle() -> OperatorCommand:
-        return OperatorCommand(np.zeros(3), False)
+        """No live input (stale, hidden tab, lost pad): everything holds still."""
+        return OperatorCommand(np.zeros(3), False, fresh=False)
 
 
 @dataclass(frozen=True)
@@ -112,6 +144,11 @@ class InputMapping:
     ) -> OperatorCommand:
         """Turn a snapshot into a command. Buttons act on the press (edge), sticks continuously.
 
+        When the snapshot carries ``presses`` (the browser console latches every edge between
+        its sends), those counts are the presses: n bumper taps step the pressure n times even
+        if they all fell between two snapshots. Otherwise a press is a level crossing the
+        threshold since ``previous`` (the local gamepad driver, read every tick).
+
         Args:
             snap: this tick's snapshot.
             previous: the snapshot applied at the tick before (None at start).
@@ -125,23 +162,28 @@ class InputMapping:
         )
         active = lx != 0.0 or ly != 0.0 or ry != 0.0
         b = snap.buttons
-        prev = previous.buttons if previous is not None else (0.0,) * N_BUTTONS
-
-        def pressed(i: int) -> bool:
-            return b[i] >= self.press_threshold and prev[i] < self.press_threshold
-
-        d_pressure = 0.0
-        if pressed(BUTTON_LB):
-            d_pressure -= self.pressure_step_psi
-        if pressed(BUTTON_RB):
-            d_pressure += self.pressure_step_psi
+        counts = snap.presses
+        thr = self.press_threshold
+        if counts is not None:
+            n_rb, n_lb = counts[BUTTON_RB], counts[BUTTON_LB]
+            n_a, n_b, n_start = counts[BUTTON_A], counts[BUTTON_B], counts[BUTTON_START]
+        else:
+            # A press is a level crossing the threshold since the previous snapshot.
+            prev = previous.buttons if previous is not None else _RELEASED
+            n_rb = int(b[BUTTON_RB] >= thr and prev[BUTTON_RB] < thr)
+            n_lb = int(b[BUTTON_LB] >= thr and prev[BUTTON_LB] < thr)
+            n_a = int(b[BUTTON_A] >= thr and prev[BUTTON_A] < thr)
+            n_b = int(b[BUTTON_B] >= thr and prev[BUTTON_B] < thr)
+            n_start = int(b[BUTTON_START] >= thr and prev[BUTTON_START] < thr)
+        d_pressure = (n_rb - n_lb) * self.pressure_step_psi
         d_force = (b[BUTTON_RT] - b[BUTTON_LT]) * self.force_rate_nps * dt_s
         return OperatorCommand(
             velocity_mps=velocity,
             active=active,
             d_force_n=d_force,
             d_pressure_psi=d_pressure,
-            close=pressed(BUTTON_A),
-            open=pressed(BUTTON_B),
-            estop=b[BUTTON_START] >= self.press_threshold,
+            close=n_a > 0,
+            open=n_b > 0,
+            # Held or tapped: a Start tap shorter than the send period still stops the arm.
+            estop=b[BUTTON_START] >= thr or n_start > 0,
         )

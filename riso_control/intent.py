@@ -12,12 +12,32 @@ metres. Everything that can overflow is done in log space.
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
+
+
+def _c_einsum() -> Callable[..., Any]:
+    """The C routine ``np.einsum`` hands every unoptimised call to (``optimize=False``, its
+    default): the same computation, without the Python wrapper and its dispatch, which cost
+    as much as the contraction on these sizes. A private numpy name, in numpy 1.x and 2.x
+    alike; the public function stands in should a numpy version move it."""
+    import importlib
+
+    for module in ("numpy._core.multiarray", "numpy.core.multiarray"):  # numpy 2.x, 1.x
+        try:
+            routine: Callable[..., Any] = importlib.import_module(module).c_einsum
+        except (ImportError, AttributeError):  # pragma: no cover - depends on the numpy version
+            continue
+        return routine
+    return np.einsum  # pragma: no cover
+
+
+_einsum = _c_einsum()
 
 #: ``"mean"`` is the paper's Eq. 8 (belief-weighted sum over all hypotheses); ``"argmax"`` moves
 #: toward the single most likely hypothesis, as the lab's original code did.
@@ -117,13 +137,14 @@ def posterior_unchecked(
     # ‖o−s‖² − ‖o−s'‖² = (s' − s)·(2o − s − s'): one contraction, no (N, G) distance temporaries.
     step = next_grasp_pos - grasp_pos
     mid = grasp_pos + next_grasp_pos
-    gain = np.einsum("ogk,gk->og", 2.0 * targets - mid, step)
+    gain = _einsum("ogk,gk->og", 2.0 * targets - mid, step)
     log_post = np.log(belief) + beta * gain
     # Log-sum-exp: subtracting the maximum keeps exp() in range for any β. Hypotheses with zero
     # prior stay at -inf and so at exactly zero.
-    log_post -= log_post.max()
+    # (The ufuncs' reduce, not the array methods: the same numbers, less dispatch per tick.)
+    log_post -= np.maximum.reduce(log_post, axis=None)
     post: FloatArray = np.exp(log_post)
-    post /= post.sum()
+    post /= np.add.reduce(post, axis=None)
     return post
 
 
@@ -151,7 +172,7 @@ def relax_belief(
     out = belief if forget_rate == 0.0 else (1.0 - forget_rate) * belief + forget_rate * prior
     if floor > 0.0:
         out = np.maximum(out, floor)
-    result: FloatArray = out / out.sum()
+    result: FloatArray = out / np.add.reduce(out, axis=None)
     return result
 
 
@@ -191,7 +212,9 @@ def assist_unchecked(
     if mode != "mean":
         raise ValueError(f"unknown assistance mode {mode!r}")
     # Σ_o Σ_g b·target − Σ_g (Σ_o b)·pos: two small contractions instead of an (N, G, 3) temporary.
-    weighted: FloatArray = np.einsum("og,ogk->k", b, tgt) - b.sum(axis=0) @ pos
+    # (np.dot and the ufunc's reduce: the same operations as @ and b.sum(axis=0), with less
+    # dispatch overhead.)
+    weighted: FloatArray = _einsum("og,ogk->k", b, tgt) - np.dot(np.add.reduce(b, axis=0), pos)
     return weighted
 
 

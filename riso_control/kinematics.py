@@ -10,6 +10,7 @@ z, and the joint position and velocity limits.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,15 @@ _LINK_TEMPLATE[:, 1, 3] = -_SA * _DH_D_M
 _LINK_TEMPLATE[:, 2, 2] = _CA
 _LINK_TEMPLATE[:, 2, 3] = _CA * _DH_D_M
 _LINK_TEMPLATE[:, 3, 3] = 1.0
+_CA_SA = np.stack([_CA, _SA], axis=1)
+# The flange (frame 8) has no joint: its link transform is the θ = 0 one, filled in here with
+# the numbers the general formula gives (signed zeros included), so that only the 7 joints are
+# computed per call.
+_LINK_TEMPLATE[7, 0, 0] = math.cos(0.0)
+_LINK_TEMPLATE[7, 0, 1] = -math.sin(0.0)
+_LINK_TEMPLATE[7, 1:3, 0] = 0.0 * _CA_SA[7]
+_LINK_TEMPLATE[7, 1:3, 1] = 1.0 * _CA_SA[7]
+_CA_SA_JOINTS = _CA_SA[:7]
 
 
 def _link_transforms(q: FloatArray) -> FloatArray:
@@ -53,19 +63,16 @@ def _link_transforms(q: FloatArray) -> FloatArray:
     T = RotX(α)·TransX(a)·RotZ(θ)·TransZ(d) (Craig, Introduction to Robotics, Eq. 3.6); only the
     upper-left 3×2 block depends on θ.
     """
-    theta = np.zeros(8)
-    theta[:7] = q
-    ct = np.cos(theta)
-    st = np.sin(theta)
+    ct = np.cos(q)
+    st = np.sin(q)
     t = _LINK_TEMPLATE.copy()
-    t[:, 0, 0] = ct
-    t[:, 0, 1] = -st
-    t[:, 1:3, 0] = st[:, np.newaxis] * _CA_SA
-    t[:, 1:3, 1] = ct[:, np.newaxis] * _CA_SA
+    t[:7, 0, 0] = ct
+    # The exact operations (negation, products) write straight into their blocks: no temporary
+    # and no second copy per block.
+    np.negative(st, out=t[:7, 0, 1])
+    np.multiply(st[:, np.newaxis], _CA_SA_JOINTS, out=t[:7, 1:3, 0])
+    np.multiply(ct[:, np.newaxis], _CA_SA_JOINTS, out=t[:7, 1:3, 1])
     return t
-
-
-_CA_SA = np.stack([_CA, _SA], axis=1)
 
 
 def _check_q(q: npt.ArrayLike) -> FloatArray:
@@ -86,8 +93,14 @@ def _frames(q: FloatArray) -> FloatArray:
     links = _link_transforms(q)
     out = np.empty((8, 4, 4))
     out[0] = links[0]
+    prev = out[0]
+    # np.dot rather than np.matmul (or @) throughout the per-tick kinematics: both hand a 2-D
+    # float64 product to the same BLAS routine (gemm, or gemv for a vector), so the numbers are
+    # identical, and np.dot's dispatch costs well under half of the matmul ufunc's on these sizes.
     for i in range(1, 8):
-        np.matmul(out[i - 1], links[i], out=out[i])
+        frame = out[i]
+        np.dot(prev, links[i], out=frame)
+        prev = frame
     return out
 
 
@@ -98,16 +111,23 @@ def forward_kinematics(q: npt.ArrayLike) -> FloatArray:
 
 
 def _jacobian_from_frames(f: FloatArray, point: FloatArray) -> FloatArray:
-    # In modified DH, joint i turns about the z axis of frame i.
-    z = f[:7, :3, 2]
-    p = f[:7, :3, 3]
-    r = point[np.newaxis] - p
+    # In modified DH, joint i turns about the z axis of frame i: column i is [z_i × r_i; z_i]
+    # with r_i from the joint's origin to the point. Plain floats: on (7, 3) arrays numpy's
+    # per-call overhead (np.cross most of all) costs more than the arithmetic, and every
+    # operation here is elementwise, so the numbers are the vectorised form's, bit for bit.
+    px, py, pz = point.tolist()
+    axes = f[:7, :3, 2].tolist()
+    vx: list[float] = []
+    vy: list[float] = []
+    vz: list[float] = []
+    for (z0, z1, z2), (o0, o1, o2) in zip(axes, f[:7, :3, 3].tolist(), strict=True):
+        r0, r1, r2 = px - o0, py - o1, pz - o2
+        vx.append(z1 * r2 - z2 * r1)
+        vy.append(z2 * r0 - z0 * r2)
+        vz.append(z0 * r1 - z1 * r0)
     jac = np.empty((6, 7))
-    # z × r, written out: np.cross costs more than the rest of this function on (7, 3) arrays.
-    jac[0] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
-    jac[1] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
-    jac[2] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
-    jac[3:] = z.T
+    jac[:3] = (vx, vy, vz)
+    jac[3:] = f[:7, :3, 2].T
     return jac
 
 
@@ -127,7 +147,6 @@ def flange_to_tcp() -> FloatArray:
 
 
 _FLANGE_TO_TCP = flange_to_tcp()
-_DIAG6 = np.diag_indices(6)
 
 
 @dataclass(frozen=True)
@@ -146,7 +165,7 @@ class PadGeometry:
 
 def tcp_pose(q: npt.ArrayLike) -> FloatArray:
     """Pose of the Franka Hand TCP in the base frame, shape (4, 4)."""
-    result: FloatArray = _frames(_check_q(q))[7] @ _FLANGE_TO_TCP
+    result: FloatArray = np.dot(_frames(_check_q(q))[7], _FLANGE_TO_TCP)
     return result
 
 
@@ -158,30 +177,38 @@ def grasp_frame_positions(
     The rigid frame is the TCP; pad k sits beside finger k (+y for soft_1, −y for soft_2) and so
     moves outward as the fingers open.
     """
-    out = np.empty((1 + pads.count, 3))
-    origin = tcp[:3, 3]
-    out[0] = origin
-    lateral = (0.5 * width_m + pads.lateral_m) * tcp[:3, 1]
+    # Plain floats: on 3-vectors numpy's per-call overhead is most of the cost. Every operation
+    # is elementwise, so the numbers are the same as the vectorised form's, bit for bit.
+    (_, yx, zx, ox), (_, yy, zy, oy), (_, yz, zz, oz) = tcp[:3].tolist()
+    half_span_m = 0.5 * width_m + pads.lateral_m
+    lx, ly, lz = half_span_m * yx, half_span_m * yy, half_span_m * yz
     # z of the TCP points out of the hand, toward the table when the hand looks down.
-    below = origin + pads.below_tips_m * tcp[:3, 2]
+    below_m = pads.below_tips_m
+    bx, by, bz = ox + below_m * zx, oy + below_m * zy, oz + below_m * zz
+    flat = [ox, oy, oz]
     for k in range(pads.count):
-        out[1 + k] = below + lateral if k % 2 == 0 else below - lateral
-    return out
+        flat += (bx + lx, by + ly, bz + lz) if k % 2 == 0 else (bx - lx, by - ly, bz - lz)
+    # One flat array reshaped: numpy builds it from a flat list in about half the time.
+    return np.array(flat).reshape(1 + pads.count, 3)
 
 
 def rotation_error(r_now: FloatArray, r_goal: FloatArray) -> FloatArray:
     """Small-angle orientation error [rad] about base axes that turns ``r_now`` toward ``r_goal``.
 
-    e = ½ Σ_i r_now[:, i] × r_goal[:, i], written as one vectorised cross product.
+    e = ½ Σ_i r_now[:, i] × r_goal[:, i], written out component by component.
     """
-    a = r_now
-    b = r_goal
-    e = np.empty(3)
-    e[0] = np.dot(a[1], b[2]) - np.dot(a[2], b[1])
-    e[1] = np.dot(a[2], b[0]) - np.dot(a[0], b[2])
-    e[2] = np.dot(a[0], b[1]) - np.dot(a[1], b[0])
-    e *= 0.5
-    return e
+    # Row by row, each row pair one BLAS dot product (ndarray.dot is np.dot, with less
+    # dispatch), then plain float arithmetic: the same operations as filling an array and
+    # halving it.
+    a0, a1, a2 = r_now
+    b0, b1, b2 = r_goal
+    return np.array(
+        (
+            (a1.dot(b2) - a2.dot(b1)) * 0.5,
+            (a2.dot(b0) - a0.dot(b2)) * 0.5,
+            (a0.dot(b1) - a1.dot(b0)) * 0.5,
+        )
+    )
 
 
 @dataclass(frozen=True)
@@ -209,7 +236,7 @@ def tcp_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The link frames (8, 4, 4) and the TCP pose (4, 4) for a (7,) float64 array the caller
     vouches for; keep the frames to get the Jacobian later without redoing the chain."""
     f = _frames(q)
-    tcp: FloatArray = f[7] @ _FLANGE_TO_TCP
+    tcp: FloatArray = np.dot(f[7], _FLANGE_TO_TCP)
     return f, tcp
 
 
@@ -238,19 +265,56 @@ def dls_ik(
         dt_s: control period [s].
     """
     margin = config.limit_margin_rad
-    room = np.minimum(q - Q_MIN_RAD, Q_MAX_RAD - q)
+    # How far each joint may move either way [rad]; the limit on the step below reuses them.
+    to_min = Q_MIN_RAD - q
+    to_max = Q_MAX_RAD - q
+    room = np.minimum(q - Q_MIN_RAD, to_max)
     weights = np.minimum(np.maximum(room / margin, 0.05), 1.0)
     # Null-space drift toward the home posture keeps the elbow away from the limits:
     # dq = dq0 + W Jᵀ (J W Jᵀ + λ² I)⁻¹ (v − J dq0), one linear solve and no explicit inverse.
     # Bounded so that far from home the drift stays gentle (it only ever moves the elbow).
-    dq0 = weights * np.clip(config.posture_gain * (Q_HOME_RAD - q), -0.2, 0.2)
-    jjt = (jac * weights) @ jac.T
-    jjt[_DIAG6] += config.damping**2
-    dq = dq0 + weights * (jac.T @ np.linalg.solve(jjt, twist - jac @ dq0))
+    # (np.minimum/np.maximum rather than np.clip, and the diagonal through a strided view rather
+    # than fancy indexing: the same numbers at a fraction of the call overhead on these sizes.)
+    drift = np.minimum(np.maximum(config.posture_gain * (Q_HOME_RAD - q), -0.2), 0.2)
+    dq0 = weights * drift
+    jac_t = jac.T
+    jjt = np.dot(jac * weights, jac_t)
+    jjt.flat[::7] += config.damping**2
+    dq = dq0 + weights * np.dot(jac_t, _solve(jjt, twist - np.dot(jac, dq0)))
     dq_max = DQ_MAX_RADPS * config.velocity_scale
-    scale = float(np.max(np.abs(dq) / dq_max))
+    scale = float(np.maximum.reduce(np.abs(dq) / dq_max))
     if scale > 1.0:
         dq /= scale
     # Never step past a position limit.
-    result: FloatArray = np.minimum(np.maximum(dq, (Q_MIN_RAD - q) / dt_s), (Q_MAX_RAD - q) / dt_s)
+    result: FloatArray = np.minimum(np.maximum(dq, to_min / dt_s), to_max / dt_s)
     return result
+
+
+def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
+    """x with a·x = b, for a (6, 6) symmetric positive definite a and a (6,) b.
+
+    The LAPACK routine ``np.linalg.solve`` itself calls (LU with partial pivoting, ``gesv``),
+    without its argument checks and error-state handling, which cost several times the
+    solve on a 6×6 system: the same numbers, bit for bit. A result that is not finite (a
+    singular ``a``, possible only with zero damping, or a non-finite ``b``) is redone by
+    ``np.linalg.solve``, so that a singular system still raises ``LinAlgError`` as it did.
+    """
+    if _SOLVE1 is not None:
+        x: FloatArray = _SOLVE1(a, b, signature="dd->d")
+        # One sum tells whether all six are finite (NaN and inf propagate through it).
+        if math.isfinite(float(np.add.reduce(x))):
+            return x
+    return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
+
+
+def _gesv_gufunc() -> Callable[..., FloatArray] | None:
+    # A private numpy module (in numpy 1.x and 2.x alike): fall back to the public function
+    # should a future numpy move it.
+    try:
+        from numpy.linalg import _umath_linalg
+    except ImportError:  # pragma: no cover - depends on the numpy version
+        return None
+    return getattr(_umath_linalg, "solve1", None)
+
+
+_SOLVE1 = _gesv_gufunc()

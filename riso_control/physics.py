@@ -81,6 +81,19 @@ class PadParams:
     full_seal_preload_n: float = 2.5
     #: A pad grips when its pressure is below this [psi].
     grip_threshold_psi: float = -1.0
+    #: How far the membrane's face draws back toward the foam at full vacuum [m], linear in the
+    #: pressure below ambient. Under a hand that holds its position this unloads the contact as
+    #: the pad deflates (ours: a membrane standing 1-2 mm proud of its foam at ambient).
+    membrane_retract_m: float = 0.0015
+    #: Time constant [s] with which the membrane conforms to (or lets go of) a surface at
+    #: ambient pressure; under vacuum it conforms slower in proportion to its compliance and
+    #: what it holds is locked (ours: a soft membrane settles within a few tenths of a second).
+    conform_tau_s: float = 0.1
+    #: Horizontal slide [m] a locked seal takes in the foam's shear before its edge starts to
+    #: peel, and the further slide over which the whole seal would peel (ours: about 1/6 of the
+    #: 6 mm foam's thickness in elastic shear; a peel front crossing a few mm of the seal).
+    seal_slip_tolerance_m: float = 0.001
+    seal_slip_break_m: float = 0.004
 
 
 @dataclass(frozen=True)
@@ -220,9 +233,64 @@ def pad_contact_geometry(
 
 
 def sealed_area_m2(overlap_m2: float, preload_n: float, spec: ObjectSpec, pad: PadParams) -> float:
-    """Area that actually seals: the flat share of the overlap, growing with the preload."""
-    engagement = min(1.0, max(0.0, preload_n / pad.full_seal_preload_n))
-    return overlap_m2 * spec.top_flat_fraction * engagement
+    """Area that seals once settled: the flat share of the overlap, growing with the preload."""
+    return overlap_m2 * spec.top_flat_fraction * engagement_target(preload_n, pad)
+
+
+def engagement_target(preload_n: float, pad: PadParams = PadParams()) -> float:
+    """The share of the reachable area [0, 1] a membrane settles onto under this preload [N]."""
+    return min(1.0, max(0.0, preload_n / pad.full_seal_preload_n))
+
+
+def membrane_retraction_m(pressure_psi: float, pad: PadParams = PadParams()) -> float:
+    """How far [m] the membrane's face has drawn back toward the foam (0 at or above ambient)."""
+    p = min(max(pressure_psi, pad.pressure_min_psi), 0.0)
+    return pad.membrane_retract_m * p / pad.pressure_min_psi
+
+
+def lock_share(pressure_psi: float, pad: PadParams = PadParams()) -> float:
+    """How locked [0, 1] the membrane's shape is: 0 at ambient (free to conform and to let go),
+    1 at full vacuum (stiffened onto the foam: it neither conforms further nor peels back).
+
+    Follows the compliance C(P) of Eq. 2: the share of the ambient compliance that is gone.
+    """
+    softest = compliance_factor(0.0, pad)
+    softness = compliance_factor(pressure_psi, pad) / softest
+    return (1.0 - softness) / (1.0 - 1.0 / softest)
+
+
+def engagement_step(
+    engagement: float, target: float, pressure_psi: float, dt_s: float, pad: PadParams = PadParams()
+) -> float:
+    """Advance the membrane's engagement toward its target over ``dt_s`` (exact for a constant
+    target and pressure).
+
+    Conforming (rising) runs at a rate proportional to the membrane's compliance C(P), so a pad
+    already under vacuum conforms 16× slower; letting go (falling, when the preload drops) runs
+    only on the unlocked share, so a seal made at ambient and then deflated with the preload
+    kept is kept, while one whose preload drops during deflation loses what was not yet locked.
+    """
+    if target >= engagement:
+        # C(P) / C(ambient): 1 at ambient, 1/16 at full vacuum.
+        rate = compliance_factor(pressure_psi, pad) / compliance_factor(0.0, pad)
+    else:
+        rate = 1.0 - lock_share(pressure_psi, pad)
+    k = 1.0 - math.exp(-dt_s * rate / pad.conform_tau_s)
+    return engagement + (target - engagement) * k
+
+
+def slip_peel(
+    engagement: float, slide_m: float, pressure_psi: float, pad: PadParams = PadParams()
+) -> float:
+    """The engagement left after a locked seal slides ``slide_m`` beyond its elastic tolerance.
+
+    Args:
+        slide_m: horizontal slide [m] beyond ``seal_slip_tolerance_m`` in this step (≥ 0).
+    """
+    if slide_m <= 0.0:
+        return engagement
+    peeled = lock_share(pressure_psi, pad) * slide_m / pad.seal_slip_break_m
+    return engagement * max(0.0, 1.0 - peeled)
 
 
 def peel_load_factor(load_offset_m: float, contact_radius_m: float) -> float:

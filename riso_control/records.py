@@ -14,6 +14,9 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 FingerAction = Literal["close", "open", "hold"]
+#: Where an object is: on the table, held, delivered to the bin, dropped, or cleared away by the
+#: experimenter after a failed attempt.
+ObjectStatus = Literal["table", "held", "in_bin", "dropped", "cleared"]
 
 
 @dataclass(frozen=True)
@@ -56,7 +59,7 @@ class ObjectView:
     centre_m: FloatArray
     height_m: float
     yaw_rad: float
-    status: str
+    status: ObjectStatus
     remaining: int = 1
 
 

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from riso_control.scene import SceneGeometry
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -25,17 +27,26 @@ class EnvelopeFlags:
     nonfinite_input: bool = False
 
 
+_NO_FLAGS = EnvelopeFlags()
+
+#: The study scene the workspace box comes from (``riso_control.scene``).
+_SCENE = SceneGeometry()
+
+
 @dataclass(frozen=True)
 class SafetyEnvelope:
     """Limits in the base frame; defaults are slow and bounded for a first session."""
 
     max_speed_mps: float = 0.25
     #: Box every grasp frame must stay in [m]: x, y, z (z_min is the table top).
-    x_range_m: tuple[float, float] = (0.20, 0.80)
-    y_range_m: tuple[float, float] = (-0.80, 0.55)
-    z_range_m: tuple[float, float] = (0.0, 0.60)
-    #: Upward contact force [N] at which downward motion stops (pads want ≈ 2-5 N of preload).
-    max_down_force_n: float = 12.0
+    x_range_m: tuple[float, float] = _SCENE.workspace_x_m
+    y_range_m: tuple[float, float] = _SCENE.workspace_y_m
+    z_range_m: tuple[float, float] = _SCENE.workspace_z_m
+    #: Upward contact force [N] at which downward motion stops: 20 N, the Cartesian force
+    #: collision threshold libfranka's examples set, so the arm's own reflex agrees with it; it
+    #: sits above the Shared mode's 15 N contact-force setpoint (the authors' code). It was
+    #: 12 N before that force controller existed.
+    max_down_force_n: float = 20.0
     grip_force_range_n: tuple[float, float] = (0.0, 70.0)
     #: The velocity limit keeps frames this far inside the box's sides and top, so that the arm's
     #: imperfect tracking of the commanded twist (damped IK, orientation hold) never crosses them.
@@ -54,7 +65,26 @@ class SafetyEnvelope:
             force_up_n: the contact force pushing the hand up (external wrench fz).
             dt_s: the control period.
         """
-        vx, vy, vz = (float(c) for c in np.asarray(velocity_mps, dtype=np.float64).reshape(3))
+        vx, vy, vz = np.asarray(velocity_mps, dtype=np.float64).reshape(3).tolist()
+        (vx, vy, vz), flags = self.limit_velocity_xyz(vx, vy, vz, grasp_pos_m, force_up_n, dt_s)
+        return np.array((vx, vy, vz)), flags
+
+    def limit_velocity_xyz(
+        self,
+        vx: float,
+        vy: float,
+        vz: float,
+        grasp_pos_m: FloatArray,
+        force_up_n: float,
+        dt_s: float,
+    ) -> tuple[tuple[float, float, float], EnvelopeFlags]:
+        """:meth:`limit_velocity` on the velocity's three components as floats [m/s], for the
+        controller's tick (which has them as floats already); returns them as floats."""
+        if vx == 0.0 and vy == 0.0 and vz == 0.0:
+            # At rest (most ticks of a teleoperated run): zero speed is never capped, the box's
+            # bounds always admit it (upper ≥ 0 ≥ lower) and it does not push down, so the
+            # checks below would pass the zeros through unchanged (signs included).
+            return (vx, vy, vz), _NO_FLAGS
         nonfinite = not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz))
         if nonfinite:
             vx = vy = vz = 0.0
@@ -70,19 +100,18 @@ class SafetyEnvelope:
             k = self.max_speed_mps / speed
             vx, vy, vz = vx * k, vy * k, vz * k
         # The most restrictive grasp frame decides: none may leave the box in this step. A frame
-        # already outside may move back in, never further out.
-        hi_pos = grasp_pos_m.max(axis=0).tolist()
-        lo_pos = grasp_pos_m.min(axis=0).tolist()
+        # already outside may move back in, never further out. (The ufuncs' own reduce rather
+        # than the array methods: the same numbers without the methods' dispatch overhead.)
+        hi_x, hi_y, hi_z = np.maximum.reduce(grasp_pos_m, axis=0).tolist()
+        lo_x, lo_y, lo_z = np.minimum.reduce(grasp_pos_m, axis=0).tolist()
+        m = self.box_margin_m
+        (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi) = self.x_range_m, self.y_range_m, self.z_range_m
         out = []
         clipped = False
-        m = self.box_margin_m
-        for v, (lo, hi), p_hi, p_lo, lo_margin in zip(
-            (vx, vy, vz),
-            (self.x_range_m, self.y_range_m, self.z_range_m),
-            hi_pos,
-            lo_pos,
-            (m, m, 0.0),
-            strict=True,
+        for v, lo, hi, p_hi, p_lo, lo_margin in (
+            (vx, x_lo, x_hi, hi_x, lo_x, m),
+            (vy, y_lo, y_hi, hi_y, lo_y, m),
+            (vz, z_lo, z_hi, hi_z, lo_z, 0.0),
         ):
             upper = max((hi - m - p_hi) / dt_s, 0.0)
             lower = min((lo + lo_margin - p_lo) / dt_s, 0.0)
@@ -95,7 +124,11 @@ class SafetyEnvelope:
         guard = pushing and out[2] < 0.0
         if guard:
             out[2] = 0.0
-        return np.array(out), EnvelopeFlags(capped, clipped, guard, nonfinite)
+        limited = (out[0], out[1], out[2])
+        if not (capped or clipped or guard or nonfinite):
+            # The usual case; the flags are immutable, so every such tick can share one.
+            return limited, _NO_FLAGS
+        return limited, EnvelopeFlags(capped, clipped, guard, nonfinite)
 
     def clamp_force(self, force_n: float) -> float:
         lo, hi = self.grip_force_range_n

@@ -9,63 +9,25 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Protocol
 
+from riso_control.backends.base import Backend
 from riso_control.controller import Controller, TickRecord
 from riso_control.input_mapping import GamepadSnapshot, InputMapping, OperatorCommand
 from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
-from riso_control.sim.world import Simulator
 from riso_control.trials import TrialChange, TrialSegmenter, TrialState
 
 log = logging.getLogger(__name__)
 
 
-class Backend(Protocol):
-    """Whatever moves: the simulator or the real rig, behind one shape."""
-
-    dt_s: float
-
-    def read_state(self) -> RobotState: ...
-
-    def send(self, command: RobotCommand) -> None: ...
-
-    def advance(self) -> list[WorldEvent]:
-        """Let one period pass; return what happened in the world meanwhile."""
-        ...
-
-    def objects(self) -> list[ObjectView]: ...
-
-    def clear_object(self, name: str) -> None:
-        """The experimenter has taken this object off the table."""
-        ...
-
-
-class SimBackend:
-    """The embedded simulator as a backend: ``advance`` steps it by one period."""
-
-    def __init__(self, sim: Simulator) -> None:
-        self.sim = sim
-        self.dt_s = sim.config.dt_s
-
-    def read_state(self) -> RobotState:
-        return self.sim.state()
-
-    def send(self, command: RobotCommand) -> None:
-        self.sim.apply(command)
-
-    def advance(self) -> list[WorldEvent]:
-        return self.sim.step()
-
-    def objects(self) -> list[ObjectView]:
-        return self.sim.object_views()
-
-    def clear_object(self, name: str) -> None:
-        self.sim.clear_object(name)
-
-
 @dataclass(frozen=True)
 class StationTick:
-    """One tick's outcome, for logging and streaming."""
+    """One tick's outcome, for logging and streaming: the controller's ``TickRecord`` (the
+    tick's state, the one schema every layer reads) and what the station did around it (the
+    command sent, the operator's input, the world's events, the trial that started or ended).
+
+    It holds no field of its own that repeats the record's: it is a container, not a second
+    shape of a tick.
+    """
 
     record: TickRecord
     command: RobotCommand
@@ -98,20 +60,30 @@ class Station:
         # A trial ended between ticks (by give_up) is reported with the next tick.
         self._ended_between_ticks: TrialState | None = None
         self.state: RobotState = backend.read_state()
+        # The last mapping's inputs and result: see _map.
+        self._mapped: tuple[InputMapping, GamepadSnapshot, GamepadSnapshot | None, float] | None
+        self._mapped = None
+        self._mapped_command = OperatorCommand.idle()
 
-    def tick(self, snapshot: GamepadSnapshot | None) -> StationTick:
+    def tick(
+        self, snapshot: GamepadSnapshot | None, input_dt_s: float | None = None
+    ) -> StationTick:
         """One control period. ``None`` means no live input: the arm holds still.
 
         The order is the hardware's: read the state, decide, command, let the period pass.
+
+        Args:
+            snapshot: the operator's input, or ``None``.
+            input_dt_s: the time the input was held for [s], when a real-time caller measured
+                it (a loop that skipped late ticks); the backend's period otherwise. A held
+                trigger then changes the grip force at its documented rate per second of wall
+                time, not per tick the loop managed to run.
         """
         state = self.backend.read_state()
         self.state = state
         snap = snapshot if snapshot is not None else GamepadSnapshot.neutral()
-        operator = (
-            self.mapping.map(snap, self._previous, self.backend.dt_s)
-            if snapshot is not None
-            else OperatorCommand.idle()
-        )
+        dt_s = self.backend.dt_s if input_dt_s is None else input_dt_s
+        operator = self._map(snap, dt_s) if snapshot is not None else OperatorCommand.idle()
         # Edges are judged against the last snapshot that was applied; a gap in the input must
         # not turn a held button into a fresh press when input resumes.
         self._previous = snap if snapshot is not None else self._previous
@@ -127,6 +99,27 @@ class Station:
         tick = StationTick(record, command, operator, snap, events, change)
         self.last = tick
         return tick
+
+    def _map(self, snap: GamepadSnapshot, dt_s: float) -> OperatorCommand:
+        """``self.mapping.map(snap, previous, dt_s)``, reusing the last result for the same inputs.
+
+        A source slower than the loop (the browser console at its frame rate, the simulated
+        operator at 60 Hz) hands the same snapshot to several ticks in a row. The mapping is
+        pure and snapshots and commands are immutable, so the same (mapping, snapshot,
+        previous snapshot, period) gives the same command, which those ticks can share.
+        """
+        key = (self.mapping, snap, self._previous, dt_s)
+        last = self._mapped
+        if (
+            last is None
+            or last[0] is not key[0]
+            or last[1] is not snap
+            or last[2] is not key[2]
+            or last[3] != dt_s
+        ):
+            self._mapped = key
+            self._mapped_command = self.mapping.map(snap, self._previous, dt_s)
+        return self._mapped_command
 
     def give_up(self, reason: str = "gave_up", *, object_name: str | None = None) -> TrialChange:
         """End the current trial as a failure (the operator or experimenter abandons it).

@@ -48,6 +48,10 @@ class TrialChange:
     ended: TrialState | None = None
 
 
+#: Most ticks neither start nor end a trial; the change is immutable, so they share one.
+_NO_CHANGE = TrialChange()
+
+
 class TrialSegmenter:
     """Feed it every tick; it says when trials start and end."""
 
@@ -67,7 +71,7 @@ class TrialSegmenter:
             started = self.current
         cur = self.current
         if cur is None:
-            return TrialChange()
+            return _NO_CHANGE
         if cur.inferred is None or cur.lifted_t_s is None:
             cur.inferred = record.inferred()
         for ev in events:
@@ -83,6 +87,8 @@ class TrialSegmenter:
                 break
         if ended is None and record.t_s - cur.started_t_s > self.timeout_s:
             ended = self._close(cur, record.t_s, False, "timeout")
+        if started is None and ended is None:
+            return _NO_CHANGE
         return TrialChange(started, ended)
 
     def give_up(

@@ -8,26 +8,32 @@ from __future__ import annotations
 
 import logging
 import secrets
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
 
+from riso_control.backends.base import Backend
+from riso_control.backends.sim import SimBackend
 from riso_control.controller import Controller, ControllerConfig
-from riso_control.sim.world import Placement, Simulator, random_layout
-from riso_control.station import Backend, SimBackend, Station
+from riso_control.scene import Placement, SceneGeometry, random_layout
+from riso_control.sim.world import Simulator
+from riso_control.station import Station
 from server.config import Settings
-from server.db import make_engine, make_session_factory, upgrade_to_head, writing_engine
-from server.loop import ControlLoop
-from server.recording import DbWorker
-from server.sample_writer import SampleWriter
-from server.security import AdminToken, resolve_admin_token
-from server.spool import FileSpool, SpoolReplayer
+from server.db.engine import make_engine, make_session_factory, upgrade_to_head, writing_engine
+from server.db.sample_writer import SampleWriter
+from server.db.spool import FileSpool, SpoolReplayer
+from server.loop.control_loop import ControlLoop
+from server.loop.recording import DbWorker
+from server.security import AdminToken, OpenLinks, resolve_admin_token
+from server.station_lock import StationLock, hold_station
 from studies.protocol import Protocol, load_protocol
 
 if TYPE_CHECKING:
-    from riso_control.drivers.hardware import RigBackend
+    from riso_control.backends.rig import RigBackend
+    from server.viewer.process import ViewerProcess
 
 log = logging.getLogger(__name__)
 
@@ -52,11 +58,21 @@ class ServerContext:
     loop: ControlLoop
     admin: AdminToken
     protocols: dict[str, Protocol] = field(default_factory=dict)
-    viewer: Any = None
+    #: The 3D view's process, when ``riso serve`` started one (``server.viewer.process``).
+    viewer: ViewerProcess | None = None
     replayer: SpoolReplayer | None = None
     #: The rig's devices, connected at the first hardware run and kept until the server stops
     #: (the arm's controller takes one client at a time: every run must share the connection).
     rig: RigBackend | None = None
+    #: This server's station: the runs it records are marked with it.
+    station: str = ""
+    #: The station's locks (data directory, PostgreSQL advisory lock), held until close.
+    station_lock: StationLock | None = None
+    #: The operator sockets open now, by token (a re-issued console link closes the old ones).
+    links: OpenLinks = field(default_factory=OpenLinks)
+    #: The table and bin of this station: the simulator's world and the rig's bin check are
+    #: built with it, and the console draws it (the operator socket's ``scene`` message).
+    scene: SceneGeometry = field(default_factory=SceneGeometry)
 
     def protocol(self, name: str) -> Protocol:
         if name not in self.protocols:
@@ -71,32 +87,81 @@ class ServerContext:
         sheet), so that the controller has the run's objects to infer and assist toward.
         """
         if self.settings.backend == "hardware":
-            from riso_control.drivers.hardware import hardware_backend, planned_views
+            from riso_control.backends.rig import hardware_backend, planned_views
 
             specs = protocol.catalog()
             if self.rig is None:
                 self.rig = hardware_backend(self.settings.rig, specs)
             self.rig.specs = specs
             self.rig.dt_s = 1.0 / protocol.control_rate_hz
+            self.rig.scene = self.scene
             self.rig.reset_for_run(planned_views(specs, layout, self.rig.scene.table_z_m))
             return self.rig
         from riso_control.sim.world import SimConfig
 
         specs = protocol.catalog()
-        return SimBackend(Simulator(specs, layout, SimConfig(dt_s=1.0 / protocol.control_rate_hz)))
+        config = SimConfig(dt_s=1.0 / protocol.control_rate_hz, scene=self.scene)
+        return SimBackend(Simulator(specs, layout, config))
+
+    def shutdown(self, reason: str, *, drain_timeout_s: float = 5.0) -> None:
+        """The graceful stop (SIGTERM, SIGINT): the run on the robot ends as interrupted.
+
+        In order: the arm is stopped (e-stop latched, so the last ticks command nothing); the
+        recording ends with its open trial closed at the real time; the loop stops; the sample
+        and event queues drain to the database for at most ``drain_timeout_s`` (what cannot be
+        written goes to the spool as the writer closes); the run is marked interrupted, so it
+        can be resumed; then :meth:`close` closes the devices and the station's locks.
+        """
+        run_id = self.loop.active_run_id if self.loop.active_status == "running" else None
+        if run_id is not None:
+            try:
+                self.loop.estop(reason)
+                self.loop.call(lambda: self.loop.end_recording("interrupted"), timeout_s=2.0)
+            except Exception:
+                log.exception("could not end the recording of run %d cleanly", run_id)
+        self.loop.stop()
+        deadline_s = time.monotonic() + drain_timeout_s
+        if not self.writer.flush(drain_timeout_s):
+            log.warning(
+                "samples still queued after %.1f s; the writer spools them", drain_timeout_s
+            )
+        self.db.flush(max(0.1, deadline_s - time.monotonic()))
+        if run_id is not None:
+            self._mark_interrupted(run_id, reason)
+        self.close()
+
+    def _mark_interrupted(self, run_id: int, reason: str) -> None:
+        from server.db import models
+
+        try:
+            with self.sessions.begin() as session:
+                run = session.get(models.Run, run_id)
+                if run is not None and run.status == "running":
+                    run.status = "interrupted"
+                    session.add(
+                        models.Event(run_id=run_id, kind="interrupted", data={"reason": reason})
+                    )
+            log.warning("run %d interrupted (%s); start it again to resume", run_id, reason)
+        except sa.exc.SQLAlchemyError:
+            # The next start of this station marks it (it is still "running" on record).
+            log.exception("could not mark run %d interrupted", run_id)
 
     def close(self) -> None:
         self.loop.stop()
         if self.rig is not None:
             self.rig.close()
             self.rig = None
-        if self.viewer is not None and hasattr(self.viewer, "stop"):
+        if self.viewer is not None:
             self.viewer.stop()
         if self.replayer is not None:
             self.replayer.stop()
         self.db.close()
         self.writer.close()
         self.engine.dispose()
+        if self.station_lock is not None:
+            # Last: the station is free only once nothing of this server can write any more.
+            self.station_lock.release()
+            self.station_lock = None
 
 
 def idle_station(protocol: Protocol) -> Station:
@@ -107,11 +172,38 @@ def idle_station(protocol: Protocol) -> Station:
 
 
 def build_context(settings: Settings, *, start_loop: bool = True) -> ServerContext:
+    """Builds (and by default starts) the server's parts for ``settings``' station.
+
+    The station's locks come first, before the schema is migrated or any file is written: a
+    second server for a station already served raises ``StationBusy`` having changed nothing.
+    """
     url = settings.resolved_database_url()
+    station = settings.station_name()
     engine = make_engine(url)
+    try:
+        lock = hold_station(
+            station,
+            data_dir=settings.data_dir,
+            spool_dir=settings.resolved_spool_dir(),
+            engine=engine,
+        )
+    except BaseException:
+        engine.dispose()
+        raise
+    try:
+        return _build_locked(settings, engine, lock, start_loop=start_loop)
+    except BaseException:
+        lock.release()
+        engine.dispose()
+        raise
+
+
+def _build_locked(
+    settings: Settings, engine: sa.Engine, lock: StationLock, *, start_loop: bool
+) -> ServerContext:
     upgrade_to_head(engine)
     sessions = make_session_factory(engine)
-    spool = FileSpool(settings.data_dir / "spool")
+    spool = FileSpool(settings.resolved_spool_dir())
     writer = SampleWriter(engine, spool=spool)
     replayer = SpoolReplayer(spool, writer, engine)
     db = DbWorker(make_session_factory(writing_engine(engine)))
@@ -127,6 +219,9 @@ def build_context(settings: Settings, *, start_loop: bool = True) -> ServerConte
     ctx = ServerContext(
         settings, engine, sessions, writer, db, loop, admin, {protocol.name: protocol}
     )
+    ctx.station = lock.station
+    ctx.station_lock = lock
+    loop.station_name = lock.station
     # Spool files left by an outage (or by a crash during one) are replayed as soon as the
     # database answers.
     ctx.replayer = replayer
@@ -137,17 +232,36 @@ def build_context(settings: Settings, *, start_loop: bool = True) -> ServerConte
 
 
 def _mark_interrupted_runs(ctx: ServerContext) -> None:
-    """A run still 'running' at start-up was cut off by a crash: mark it interrupted."""
-    from server import models
+    """A run of this station still 'running' at start-up was cut off by a crash: mark it
+    interrupted. Other stations' runs are theirs (they may be running right now)."""
+    from server.db import models
 
     with ctx.sessions.begin() as session:
-        stale = session.scalars(sa.select(models.Run).where(models.Run.status == "running")).all()
+        # Runs from before stations existed belong to whichever station starts first on them
+        # (such a database had one server).
+        session.execute(
+            sa.update(models.Run).where(models.Run.station == "").values(station=ctx.station)
+        )
+        stale = session.scalars(
+            sa.select(models.Run).where(
+                models.Run.status == "running", models.Run.station == ctx.station
+            )
+        ).all()
         for run in stale:
             run.status = "interrupted"
-            # A trial cut off by the crash ends as a failure with that reason (it can be coded).
+            # A trial cut off by the crash ends as a failure with that reason (it can be coded),
+            # at its last stored sample: its real duration up to the crash.
             for trial in run.trials:
                 if trial.ended_t_s is None:
-                    trial.ended_t_s = trial.started_t_s
+                    last_t_s = session.scalar(
+                        sa.select(sa.func.max(models.Sample.t_s)).where(
+                            models.Sample.run_id == run.id,
+                            models.Sample.trial_index == trial.index,
+                        )
+                    )
+                    end_t_s = max(trial.started_t_s, float(last_t_s or trial.started_t_s))
+                    trial.ended_t_s = end_t_s
+                    trial.duration_s = end_t_s - trial.started_t_s
                     trial.auto_success = False
                     trial.auto_failure_reason = "interrupted"
             session.add(models.Event(run_id=run.id, kind="interrupted", data={"reason": "restart"}))

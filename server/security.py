@@ -1,4 +1,5 @@
-"""Admin and operator tokens: where the admin token comes from, hashing and comparison."""
+"""Admin and operator tokens: where the admin token comes from, hashing and comparison, and
+which operator sockets are open on which token (so a re-issued link ends the old one's)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import hmac
 import logging
 import os
 import secrets
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -100,3 +103,67 @@ def tokens_equal(given: str | None, expected: str) -> bool:
     if given is None:
         return False
     return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+
+
+#: A newer console link was issued for the run (as HTTP 410 Gone: this link is over for good).
+#: Closes the old link's operator socket and its 3D-view sockets alike.
+CLOSE_LINK_REPLACED = 4410
+LINK_REPLACED_REASON = "this link was replaced"
+
+
+@dataclass
+class OpenLink:
+    """One socket of an operator link (its console's, or its 3D view's), by the token it opened
+    with (see :class:`OpenLinks`).
+
+    Attributes:
+        token_hash: the operator token's hash.
+        console_id: the loop's console of the socket, once it has one.
+        wake: called (from any thread) when the link is replaced: wakes the socket's closer.
+        replaced: set when the run's link was re-issued; the socket then applies nothing more.
+    """
+
+    token_hash: str
+    console_id: int | None = None
+    wake: Callable[[], None] | None = None
+    replaced: bool = False
+
+
+class OpenLinks:
+    """The operator sockets open now, by token, so that re-issuing a run's console link ends
+    the old link's sockets at once rather than leaving them driving the arm.
+
+    A socket registers *before* its token is checked: a link re-issued between the check and
+    the registration would otherwise miss it. Either the check sees the new token (and refuses),
+    or :meth:`replace` sees the registration.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._open: dict[int, OpenLink] = {}
+
+    def open(self, token_hash: str) -> OpenLink:
+        link = OpenLink(token_hash)
+        with self._lock:
+            self._open[id(link)] = link
+        return link
+
+    def attach(self, link: OpenLink, console_id: int | None, wake: Callable[[], None]) -> bool:
+        """Give the link its console (None for a 3D-view socket, which drives nothing) and its
+        closer; False when it was replaced meanwhile."""
+        with self._lock:
+            link.console_id = console_id
+            link.wake = wake
+            return not link.replaced
+
+    def close(self, link: OpenLink) -> None:
+        with self._lock:
+            self._open.pop(id(link), None)
+
+    def replace(self, old_token_hash: str) -> list[OpenLink]:
+        """Mark every socket of the old token replaced; the ones to close and wake."""
+        with self._lock:
+            hit = [link for link in self._open.values() if link.token_hash == old_token_hash]
+            for link in hit:
+                link.replaced = True
+            return hit

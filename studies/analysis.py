@@ -23,13 +23,16 @@ from scipy import optimize, stats
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "BETTER",
     "METRIC_LABELS",
     "METRIC_NAMES",
     "RunSummary",
     "analyze",
     "ci95_dz",
     "n_for_power",
+    "replications_table",
     "results_table",
+    "summarize_replications",
 ]
 
 METRIC_NAMES: tuple[str, ...] = ("success", "grasp_time_s", "grasp_distance_m", "input_time_s")
@@ -42,6 +45,15 @@ METRIC_LABELS: Mapping[str, str] = {
     "input_time_s": "Input time (s)",
 }
 """Human-readable name with unit of each metric, for tables and figure axes."""
+
+BETTER: Mapping[str, int] = {
+    "success": 1,
+    "grasp_time_s": -1,
+    "grasp_distance_m": -1,
+    "input_time_s": -1,
+}
+"""Which way each metric improves: +1 when higher is better, −1 when lower is (less time, less
+path, less operator effort; the paper reads all three that way)."""
 
 _ALPHA = 0.05
 _TARGET_POWER = 0.8
@@ -214,7 +226,9 @@ def _metric_entry(
 ) -> dict[str, Any]:
     """The paired comparison of one metric; the two value arrays are aligned by participant."""
     n = baseline_values.shape[0]
-    diff = treatment_values - baseline_values
+    # The paper's sign convention: baseline − treatment (Human − Shared), so a positive t on
+    # input time means Shared needed less input, as the paper's t(9) = 9.28.
+    diff = baseline_values - treatment_values
     # Zero variance of the differences makes t, d_z and their interval undefined (0/0 or x/0),
     # so they are reported as null instead of letting scipy return NaN or inf.
     # Differences that agree to within rounding (every participant gained exactly one of 15
@@ -229,7 +243,7 @@ def _metric_entry(
     dz: float | None = None
     ci: tuple[float, float] | None = None
     if testable:
-        test = stats.ttest_rel(treatment_values, baseline_values)
+        test = stats.ttest_rel(baseline_values, treatment_values)
         t_stat = _finite_or_none(test.statistic)
         p_value = _finite_or_none(test.pvalue)
         dz = _finite_or_none(float(diff.mean()) / sd_diff)
@@ -242,7 +256,7 @@ def _metric_entry(
 
     wilcoxon: dict[str, float | None] | None = None
     if n >= 1 and bool((diff != 0.0).any()):
-        w = stats.wilcoxon(treatment_values, baseline_values)
+        w = stats.wilcoxon(baseline_values, treatment_values)
         wilcoxon = {
             "statistic": _finite_or_none(w.statistic),
             "p": _finite_or_none(w.pvalue),
@@ -256,7 +270,7 @@ def _metric_entry(
         "p": p_value,
         "dz": dz,
         "ci95": [ci[0], ci[1]] if ci is not None else None,
-        "diff": f"{treatment} - {baseline}",
+        "diff": f"{baseline} - {treatment}",
         "n": n,
         "shapiro_p": shapiro_p,
         "wilcoxon": wilcoxon,
@@ -274,8 +288,8 @@ def analyze(
 
     Runs are paired by participant; a participant without a run in both conditions is left out
     (and logged), and ``participants`` counts the paired ones. Differences are taken as
-    ``conditions[1] − conditions[0]`` ("shared − human"), so a negative t on grasp time means that
-    shared control was faster.
+    ``conditions[0] − conditions[1]`` ("human − shared", the paper's convention), so a positive t
+    on grasp time means that shared control was faster.
 
     Args:
         runs: One summary per finished run.
@@ -324,14 +338,10 @@ def analyze(
         cond_runs = [by_participant[p][condition] for p in paired]
         table: dict[str, float | None] = {}
         for name in object_names:
-            outcomes = [bool(r.per_object[name]) for r in cond_runs if name in r.per_object]
-            if len(outcomes) < len(cond_runs):
-                logger.warning(
-                    "%d %s runs have no outcome for %r; left out of its success rate",
-                    len(cond_runs) - len(outcomes),
-                    condition,
-                    name,
-                )
+            # An object a run never lifted has no trial of its own, yet it is a failure, as the
+            # run's success (delivered ÷ objects) counts it: leaving it out would inflate the
+            # per-object rates and make them disagree with the run-level success.
+            outcomes = [bool(r.per_object.get(name, False)) for r in cond_runs]
             table[name] = float(np.mean(outcomes)) if outcomes else None
         per_object_success[condition] = table
 
@@ -408,7 +418,7 @@ def results_table(results: Mapping[str, Any]) -> str:
 
     title = (
         f"Paired comparison, n = {results['participants']} participants "
-        f"({conditions[1]} - {conditions[0]})"
+        f"(t and d_z of {conditions[0]} - {conditions[1]})"
     )
     return (
         "\n".join(
@@ -431,3 +441,131 @@ def _render(header: list[str], rows: list[list[str]]) -> str:
     for row in rows:
         lines.append("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)).rstrip())
     return "\n".join(lines)
+
+
+def _quantiles(values: Sequence[float | None], qs: Sequence[float]) -> list[float | None]:
+    finite = np.array([v for v in values if v is not None], dtype=np.float64)
+    if finite.size == 0:
+        return [None for _ in qs]
+    return [float(np.quantile(finite, q)) for q in qs]
+
+
+def summarize_replications(studies: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The ``replications`` object of the results JSON from K analyses of independent studies.
+
+    Per metric: each replication's p, d_z, t and mean difference (first − second arm, the sign of
+    the single-study entries), and the power in each direction: the share of replications with
+    p < .05 whose difference favours that arm (by :data:`BETTER`). A replication whose statistics
+    are undefined (zero variance of the differences) counts as not significant. In an A/A study
+    ``rejection_rate`` (either direction) is the false-positive rate.
+
+    Args:
+        studies: Outputs of :func:`analyze`, all with the same two conditions.
+
+    Returns:
+        ``{"k": K, "diff": "<first> - <second>", "metrics": {<metric>: {...}}}``.
+
+    Raises:
+        ValueError: When there is no study or their conditions differ.
+    """
+    if not studies:
+        raise ValueError("need at least one replication")
+    first, second = studies[0]["conditions"]
+    if any(list(s["conditions"]) != [first, second] for s in studies):
+        raise ValueError("every replication must compare the same two conditions")
+    k = len(studies)
+    metrics: dict[str, dict[str, Any]] = {}
+    for metric in METRIC_NAMES:
+        entries = [s["metrics"][metric] for s in studies]
+        p_values: list[float | None] = [e["p"] for e in entries]
+        mean_diff: list[float | None] = []
+        for e in entries:
+            a, b = e[first]["mean"], e[second]["mean"]
+            mean_diff.append(None if a is None or b is None else float(a) - float(b))
+        second_better = first_better = 0
+        for p, d in zip(p_values, mean_diff, strict=True):
+            if p is None or d is None or p >= _ALPHA or d == 0.0:
+                continue
+            # The difference is first − second: the second arm is better when it moves the
+            # metric the good way, i.e. when the difference has the opposite sign to BETTER.
+            if d * BETTER[metric] < 0.0:
+                second_better += 1
+            else:
+                first_better += 1
+        dz_values: list[float | None] = [e["dz"] for e in entries]
+        finite_dz = [d for d in dz_values if d is not None]
+        mean_dz = float(np.mean(finite_dz)) if finite_dz else None
+        metrics[metric] = {
+            "p": p_values,
+            "dz": dz_values,
+            "t": [e["t"] for e in entries],
+            "mean_diff": mean_diff,
+            f"power_{second}_better": second_better / k,
+            f"power_{first}_better": first_better / k,
+            "rejection_rate": (second_better + first_better) / k,
+            "dz_mean": mean_dz,
+            "dz_quantiles": dict(
+                zip(
+                    ("q025", "q50", "q975"), _quantiles(dz_values, (0.025, 0.5, 0.975)), strict=True
+                )
+            ),
+            "mean_diff_quantiles": dict(
+                zip(
+                    ("q025", "q50", "q975"), _quantiles(mean_diff, (0.025, 0.5, 0.975)), strict=True
+                )
+            ),
+            "n_for_80_power": n_for_power(mean_dz),
+        }
+    return {"k": k, "diff": f"{first} - {second}", "metrics": metrics}
+
+
+def _range(quantiles: Mapping[str, float | None], digits: int) -> str:
+    low = _format_float(quantiles["q025"], digits)
+    high = _format_float(quantiles["q975"], digits)
+    return f"[{low}, {high}]"
+
+
+def replications_table(results: Mapping[str, Any]) -> str:
+    """A plain-text report of the ``replications`` object: effect distributions and power.
+
+    Args:
+        results: A results JSON holding ``replications``.
+
+    Returns:
+        A titled table with a trailing newline.
+    """
+    reps = results["replications"]
+    first, second = results["conditions"]
+    header = [
+        "metric",
+        f"mean diff ({first} - {second}) median [95% range]",
+        "d_z mean [95% range]",
+        "median p",
+        f"power {second} better",
+        f"power {first} better",
+        "n for 80 %",
+    ]
+    rows: list[list[str]] = []
+    for metric in METRIC_NAMES:
+        entry = reps["metrics"][metric]
+        md = entry["mean_diff_quantiles"]
+        dz = entry["dz_quantiles"]
+        (median_p,) = _quantiles(entry["p"], (0.5,))
+        n80 = entry["n_for_80_power"]
+        rows.append(
+            [
+                METRIC_LABELS.get(metric, metric),
+                f"{_format_float(md['q50'])} {_range(md, 3)}",
+                f"{_format_float(entry['dz_mean'], 2)} {_range(dz, 2)}",
+                _format_p(median_p),
+                f"{entry[f'power_{second}_better']:.2f}",
+                f"{entry[f'power_{first}_better']:.2f}",
+                "–" if n80 is None else str(n80),
+            ]
+        )
+    title = (
+        f"{reps['k']} replications of n = {results['participants']} participants; "
+        f"differences and d_z are {first} - {second}.\nPower: the share of replications with "
+        "p < .05 favouring that arm (success: higher is better; times, distance, input: lower)."
+    )
+    return "\n".join([title, _render(header, rows)]) + "\n"

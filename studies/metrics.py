@@ -142,10 +142,14 @@ def segment_metrics(
     step_m = np.linalg.norm(np.diff(ee, axis=0), axis=1)
     counts = over[:-1]
     counts_input = counts & active[:-1]
+    duration_s = float(dt_s[counts].sum())
+    # Input time is a subset of the same intervals, but numpy's pairwise summation rounds a
+    # subset differently from the whole: the clamp removes that last-bit excess only.
+    input_time_s = min(float(dt_s[counts_input].sum()), duration_s)
     return SegmentMetricValues(
-        duration_s=float(dt_s[counts].sum()),
+        duration_s=duration_s,
         distance_m=float(step_m[counts].sum()),
-        input_time_s=float(dt_s[counts_input].sum()),
+        input_time_s=input_time_s,
     )
 
 

@@ -1,25 +1,65 @@
 """Fixtures shared by the test tree: the protocol-level simulator of the Franka (franky-sim).
 
 franky-sim listens on libfranka's fixed ports (1337 for the arm, 1338 for the hand), so one
-server is started for the whole session and every test that needs it shares it; it takes one
-client at a time, so each test closes its connections before the next one connects. Each new
-connection starts a fresh simulation (the robot's clock restarts near zero).
+server is started for the whole session (``franky_sim_server``) and every test that needs it
+shares it; it takes one client at a time, so each test closes its connections before the next
+one connects. A new connection restarts the simulation's clock but not its arm or hand, so tests
+take ``franky_sim``, which first puts the arm back at franky-sim's start posture, at rest, and
+opens the hand: each test starts from the same state whatever ran before it (the suite runs in
+random order, pytest-randomly).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+
+log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
 FRANKY_SIM_HOST = "127.0.0.1"
 FCI_PORT = 1337
+#: Debian's Chromium: the browser tests never download a browser build.
+CHROMIUM = "/usr/bin/chromium"
+
+
+#: Fixtures that bring a marker's device family with them: a test that takes one is marked, so
+#: ``pytest -m <marker>`` selects it even where its module forgot the marker.
+FIXTURE_MARKERS = {
+    "franky_sim": "franky_sim",
+    "franky_sim_server": "franky_sim",
+    "playwright_driver": "browser",
+    "browser": "browser",
+    "page": "browser",
+    "pg_schemas": "postgres",
+    "private_postgres": "postgres",
+}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # tryfirst: before ``-m`` deselects by marker.
+    for item in items:
+        for fixture in getattr(item, "fixturenames", ()):
+            marker = FIXTURE_MARKERS.get(fixture)
+            if marker is not None and item.get_closest_marker(marker) is None:
+                item.add_marker(marker)
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    """Print the order's seed last, beside the failures, also under ``-q`` (which hides the
+    header where pytest-randomly prints it): ``--randomly-seed=N`` replays the same order."""
+    seed = config.getoption("randomly_seed", default=None)
+    if isinstance(seed, int) and config.getoption("randomly_reorganize", default=False):
+        terminalreporter.write_line(f"random order: replay it with --randomly-seed={seed}")
 
 
 def _port_open(port: int) -> bool:
@@ -29,9 +69,10 @@ def _port_open(port: int) -> bool:
 
 
 @pytest.fixture(scope="session")
-def franky_sim() -> Iterator[str]:
+def franky_sim_server() -> Iterator[str]:
     """franky-sim (MuJoCo FR3) running as a subprocess on 127.0.0.1; yields its host.
 
+    Tests take ``franky_sim`` instead (the same server, arm and hand put back first).
     Skips, with the reason, when franky-control is missing, the port is taken, the simulator's
     own virtual environment cannot be built (``scripts/franky-sim-venv.sh``) or it does not start.
     """
@@ -87,19 +128,80 @@ def franky_sim() -> Iterator[str]:
 
 #: franky-sim's own start posture (``franky_sim.constants.DEFAULT_INITIAL_JOINT_POS``) [rad].
 FRANKY_SIM_START_Q_RAD = (0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785)
+#: Homed means every joint within this of the start posture [rad] and slower than the speed
+#: below [rad/s] (ours: franky-sim settles to ~1e-4 rad and ~2e-4 rad/s within 1 s of robot time
+#: after a joint motion; these leave a margin while still being the posture a fresh sim has).
+HOMED_TOL_RAD = 0.002
+AT_REST_RADPS = 0.005
+#: Wall-clock bound on homing [s]: franky-sim runs well below real time on a loaded machine.
+HOMING_WALL_S = 60.0
+
+
+#: Homing attempts: on a loaded machine franky-sim can miss libfranka's UDP deadline
+#: ("UDP receive: Timeout"); a new connection then homes it (ours: 3 is past any seen so far).
+HOMING_ATTEMPTS = 3
+
+
+def _home_franky_sim(host: str) -> None:
+    """Move franky-sim's arm to its start posture, wait until it settles there, open the hand."""
+    import franky
+
+    robot = franky.Robot(host, realtime_config=franky.RealtimeConfig.Ignore)
+    robot.recover_from_errors()
+    robot.relative_dynamics_factor = 0.3
+    robot.move(franky.JointMotion(franky.JointState(list(FRANKY_SIM_START_Q_RAD))))
+    deadline = time.monotonic() + HOMING_WALL_S
+    while True:
+        state = robot.state
+        off_rad = max(abs(q - q0) for q, q0 in zip(state.q, FRANKY_SIM_START_Q_RAD, strict=True))
+        speed_radps = max(abs(dq) for dq in state.dq)
+        if off_rad < HOMED_TOL_RAD and speed_radps < AT_REST_RADPS:
+            break
+        if time.monotonic() > deadline:
+            pytest.fail(
+                f"franky-sim's arm did not settle at its start posture within {HOMING_WALL_S} s:"
+                f" {off_rad:.4f} rad off, {speed_radps:.4f} rad/s (t = {state.time.to_sec()} s)"
+            )
+        time.sleep(0.01)
+    gripper = franky.Gripper(host)
+    opened = gripper.move(gripper.max_width, 0.1)
+    # franky-sim takes one client at a time: disconnect before the test connects.
+    del robot, gripper
+    assert opened, "franky-sim's hand did not open"
 
 
 @pytest.fixture
-def franky_sim_at_start(franky_sim: str) -> str:
-    """franky-sim with its arm moved back to the start posture; yields its host.
+def franky_sim(franky_sim_server: str) -> str:
+    """franky-sim with its arm at the start posture, at rest, and its hand open; yields its host.
 
-    A new connection restarts franky-sim's clock but not its arm: without this, a test would
-    start wherever the one before it left the arm (perhaps at the edge of the workspace).
+    The shared server keeps its arm and hand between connections: without this a test would
+    start wherever the one before it left them (perhaps at the workspace's edge, or grasping).
+    franky's joint motion returns while the arm still moves (~0.3 rad/s, 0.03 rad short of the
+    target), and a disconnection freezes the arm where it is (x = 0.559 m instead of 0.554 m, from
+    where the drive tests fell short of their distances), so the fixture waits until it settles.
     """
     import franky
 
-    robot = franky.Robot(franky_sim, realtime_config=franky.RealtimeConfig.Ignore)
-    robot.relative_dynamics_factor = 0.3
-    robot.move(franky.JointMotion(franky.JointState(list(FRANKY_SIM_START_Q_RAD))))
-    del robot  # franky-sim takes one client at a time: disconnect before the test connects
-    return franky_sim
+    for attempt in range(1, HOMING_ATTEMPTS + 1):
+        try:
+            _home_franky_sim(franky_sim_server)
+            break
+        except franky.NetworkException as exc:
+            if attempt == HOMING_ATTEMPTS:
+                raise
+            log.warning("homing franky-sim, attempt %d of %d: %s", attempt, HOMING_ATTEMPTS, exc)
+    return franky_sim_server
+
+
+@pytest.fixture(scope="session")
+def playwright_driver() -> Iterator[Any]:
+    """Playwright's sync API, started once for the session; every browser test launches its
+    Chromium from it. A second ``sync_playwright()`` while one runs fails ("using Playwright Sync
+    API inside the asyncio loop"), so a test that started its own failed whenever it ran after
+    a test that holds the session's browser.
+    """
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"Debian's chromium is not installed at {CHROMIUM} (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    with sync_api.sync_playwright() as driver:
+        yield driver

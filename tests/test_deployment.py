@@ -25,9 +25,9 @@ import yaml
 from sqlalchemy.engine import make_url
 
 from server import app as server_app
-from server import db as server_db
 from server.cli import build_parser
 from server.config import Settings
+from server.db import engine as server_db
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
@@ -38,6 +38,7 @@ ENV_PREFIX = str(Settings.model_config.get("env_prefix", ""))
 SETTINGS_ENV_NAMES = frozenset(f"{ENV_PREFIX}{name}".upper() for name in Settings.model_fields)
 DEFAULT_PORT = int(Settings.model_fields["port"].default)
 DEFAULT_VISER_PORT = int(Settings.model_fields["viser_port"].default)
+DEFAULT_VIEW_PORT = int(Settings.model_fields["view_port"].default)
 
 # Compose interpolation: ${NAME}, ${NAME:-default}, ${NAME-default}, ${NAME:?error}, ${NAME?error}.
 INTERPOLATION = re.compile(r"\$\{(?P<name>\w+)(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}")
@@ -70,11 +71,14 @@ def environment(service: Mapping[str, Any]) -> dict[str, str]:
     return {str(key): "" if value is None else str(value) for key, value in env.items()}
 
 
-def published_ports(service: Mapping[str, Any]) -> list[tuple[str, int, int]]:
-    """``(host_ip, host_port, container_port)`` of each short-syntax ``ports:`` entry."""
+def published_ports(
+    service: Mapping[str, Any], host_env: Mapping[str, str] = HOST_ENV
+) -> list[tuple[str, int, int]]:
+    """``(host_ip, host_port, container_port)`` of each short-syntax ``ports:`` entry, with the
+    host shell's variables substituted as compose does."""
     ports = []
     for entry in service.get("ports", []):
-        parts = str(entry).removesuffix("/tcp").split(":")
+        parts = interpolate(str(entry), host_env).removesuffix("/tcp").split(":")
         assert len(parts) == 3, f"{entry!r}: publish with an explicit host address"
         ports.append((parts[0], int(parts[1]), int(parts[2])))
     return ports
@@ -185,17 +189,35 @@ def test_admin_token_is_required_from_the_shell(server: dict[str, Any]) -> None:
 
 def test_published_ports_are_the_servers_ports_on_loopback(server: dict[str, Any]) -> None:
     env = environment(server)
-    expected = {
-        int(env.get("RISO_PORT", DEFAULT_PORT)),
-        int(env.get("RISO_VISER_PORT", DEFAULT_VISER_PORT)),
-    }
+
+    def view_port(host_env: Mapping[str, str]) -> int:
+        return int(interpolate(env.get("RISO_VIEW_PORT", str(DEFAULT_VIEW_PORT)), host_env))
+
+    expected = {int(env.get("RISO_PORT", DEFAULT_PORT)), view_port(HOST_ENV)}
     ports = published_ports(server)
-    assert {container for _, _, container in ports} == expected == {8000, 8080}
+    assert {container for _, _, container in ports} == expected == {8000, 8001}
     assert all(host == container for _, host, container in ports)
     # Loopback by default: opening to the lab network is a deliberate edit (docs/deployment.md).
     assert {ip for ip, _, _ in ports} == {"127.0.0.1"}
+    # The host side moves with variables, so the stack can run beside a `make run`.
+    moved_env = {**HOST_ENV, "RISO_HOST_PORT": "8100", "RISO_HOST_VIEW_PORT": "8101"}
+    moved = published_ports(server, moved_env)
+    assert sorted((host, container) for _, host, container in moved) == [(8100, 8000), (8101, 8101)]
+    # The server writes the view's port into the console's frame address: the port it
+    # listens on inside the container must be the one the host publishes.
+    assert view_port(moved_env) == 8101
     exposed = {int(port) for arguments in dockerfile_args("EXPOSE") for port in arguments.split()}
     assert exposed == expected
+
+
+def test_the_viser_process_stays_on_the_containers_loopback(server: dict[str, Any]) -> None:
+    # The view reaches browsers through the server's own ports; viser's process has no login,
+    # so it must neither bind the container's interfaces nor be published.
+    env = environment(server)
+    viser_host = env.get("RISO_VISER_HOST", str(Settings.model_fields["viser_host"].default))
+    assert viser_host in ("127.0.0.1", "localhost", "::1"), viser_host
+    viser_port = int(env.get("RISO_VISER_PORT", DEFAULT_VISER_PORT))
+    assert viser_port not in {container for _, _, container in published_ports(server)}
 
 
 @pytest.mark.parametrize(
@@ -319,6 +341,7 @@ def test_dockerfile_cmd_runs_riso_serve_on_all_interfaces() -> None:
     assert args.allow_lan is True
     assert args.port in (None, DEFAULT_PORT)
     assert args.viser_port in (None, DEFAULT_VISER_PORT)
+    assert args.view_port in (None, DEFAULT_VIEW_PORT)
 
 
 def test_dockerfile_installs_the_project_from_the_repo() -> None:

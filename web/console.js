@@ -4,6 +4,20 @@
 // The console gives input no meaning of its own: riso_control/input_mapping.py on the server is the
 // one mapping, shared with the local gamepad driver. The console's job is to send snapshots only
 // while it is safe to (tab visible, an input device present, socket open) and to say why not.
+//
+// Input runs on its own clock, never on the drawing one. With the embedded 3D view rendered in
+// software, requestAnimationFrame fell to 0.6-2.6 frames/s, and a console that polled the pad per
+// frame lost taps and most of a held trigger. So:
+//  - a timer polls the pad every POLL_MS (the Gamepad API exists only on the main thread, not in
+//    workers, so a Worker cannot poll it; a visible page's timers are not throttled, and a
+//    hidden page sends nothing by design, so no MessageChannel/scheduler tricks are needed);
+//  - every rising edge seen by a poll (pad) or a keydown (keyboard) is latched in `presses`, a
+//    per-button count since the socket opened, sent with every frame: the server counts presses
+//    from it, so a tap shorter than a send period, or two frames read in one server tick, still
+//    make one step each;
+//  - frames go out every SEND_PERIOD_MS on a drift-free schedule, whatever the page draws;
+//  - the send rate and the input-to-state latency the operator really gets are measured and
+//    shown, with a warning when either degrades.
 
 const N_AXES = 4;
 const N_BUTTONS = 17;
@@ -11,8 +25,22 @@ const BUTTON_NAMES = ["A", "B", "X", "Y", "LB", "RB", "LT", "RT", "Back", "Start
   "LS", "RS", "↑", "↓", "←", "→", "Home"];
 const AXIS_NAMES = ["LX", "LY", "RX", "RY"];
 const PING_PERIOD_MS = 1000;
+// Ours: 60 Hz is the contract's nominal rate (CONTRACTS.md §4); polling at 4 ms (the browser's
+// minimum timer step) catches a pad button held for a single poll.
+const SEND_HZ = 60;
+const SEND_PERIOD_MS = 1000 / SEND_HZ;
+const POLL_MS = 4;
+// Ours: warn below 90 % of the nominal rate, above 150 ms p95 input-to-state latency (the server
+// itself needs ≤ 12 ms; the rest is the network and the 50 Hz state stream), or after a 250 ms
+// gap between frames (the server's input timeout: the arm stops).
+const RATE_WARN_FRACTION = 0.9;
+const LATENCY_WARN_MS = 150;
+const GAP_WARN_MS = 250;
+const STATS_WINDOW_MS = 2000;
 const BACKOFF_MIN_MS = 500;
 const BACKOFF_MAX_MS = 8000;
+// The server's close code when the run's console link was re-issued (server/api/routes/operator_ws.py).
+const CLOSE_LINK_REPLACED = 4410;
 
 // Keyboard → standard-layout snapshot. `event.code` names physical keys, so the layout is the same
 // on AZERTY and QWERTZ keyboards.
@@ -45,12 +73,25 @@ const state = {
   seq: 0,
   rttMs: null,
   latest: null,          // the newest state message; rendered once per animation frame
+  scene: null,           // the station's table and bin (the socket's `scene` message)
   // "gamepad" while a pad is connected, "keyboard" when none was ever seen, "lost" after a pad
   // went away: then nothing is sent until the pad returns or the operator chooses the keyboard.
   source: "keyboard",
   padIndex: null,
   keys: new Set(),
   lastStatus: "",
+  // Set when the link can never work (no token, run finished, link replaced): no more retries.
+  final: null,
+  // Presses per button since the socket opened (see the header), and the last polled levels.
+  presses: new Array(N_BUTTONS).fill(0),
+  padDown: new Array(N_BUTTONS).fill(false),
+  snapshot: null,
+  pad: null,
+  nextSendMs: 0,
+  sentAt: new Map(),      // seq → performance.now() when sent, for the input-to-state latency
+  sendTimes: [],          // performance.now() of recent sends, for the real send rate
+  latencies: [],          // [receivedAt, ms] of recent input-to-state latencies
+  lastAckSeq: -1,
 };
 
 // ------------------------------------------------------------------------------------------------
@@ -63,16 +104,23 @@ function socketUrl() {
 
 function connect() {
   if (!token) {
-    setConn("bad", "no operator token");
-    showBanner("This console needs the run's link from the dashboard (…/console?token=…).", true);
+    setFinal("no operator token",
+      "This page needs the run's console link from the dashboard (…/console?token=…). Ask the experimenter for it.");
     return;
   }
+  if (state.final) return;
   setConn("warn", state.everConnected ? "reconnecting…" : "connecting…");
   const ws = new WebSocket(socketUrl());
   let opened = false;
   state.socket = ws;
   ws.addEventListener("open", () => {
     opened = true;
+    // Press counts are per socket: the server compares them only within one connection.
+    state.presses.fill(0);
+    state.sentAt.clear();
+    state.lastAckSeq = -1;
+    state.sendingSince = null;
+    state.sendTimes = [];
     state.connected = true;
     state.everConnected = true;
     state.backoffMs = BACKOFF_MIN_MS;
@@ -82,16 +130,57 @@ function connect() {
     ping();
   });
   ws.addEventListener("message", (event) => onMessage(event.data));
-  ws.addEventListener("close", () => {
+  ws.addEventListener("close", (event) => {
     state.connected = false;
     state.socket = null;
     state.rttMs = null;
-    // The server refuses a token before the handshake completes, so a socket that never opened
-    // most likely carries a wrong token or belongs to a run that has ended.
-    const reason = opened ? "connection lost" : "refused (token invalid or run ended?)";
-    setConn("bad", reason);
-    scheduleReconnect();
+    if (state.final) return;
+    if (event.code === CLOSE_LINK_REPLACED) {
+      // The experimenter issued a newer link for this run: this one will never work again.
+      setFinal(...LINK_FINAL.replaced);
+      return;
+    }
+    if (opened) {
+      setConn("bad", "connection lost");
+      scheduleReconnect();
+      return;
+    }
+    // The server refuses a bad token before the handshake, which the browser cannot tell from a
+    // server that is down: ask the server what the link is, and stop for good if it is over.
+    checkLink();
   });
+}
+
+const LINK_FINAL = {
+  finished: ["run finished", "This run has finished: the console has nothing more to drive. Close this page, or ask the experimenter for the next run's link."],
+  aborted: ["run aborted", "This run was aborted. Ask the experimenter for a new link."],
+  replaced: ["link replaced", "This console link was replaced: the experimenter issued a newer link for this run, and this one no longer drives the arm. Ask the experimenter for the current link."],
+  invalid: ["link not valid", "This console link is not valid (a newer link may have been issued for the run). Ask the experimenter for the current link."],
+};
+
+async function checkLink() {
+  let status = null;
+  try {
+    const res = await fetch("/console/link-status", {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ token }),
+    });
+    if (res.ok) status = (await res.json()).status;
+  } catch { status = null; }
+  if (status in LINK_FINAL) {
+    setFinal(...LINK_FINAL[status]);
+    return;
+  }
+  // The server is unreachable, or the run is still open (a passing refusal): retry.
+  setConn("bad", status ? "refused, retrying…" : "server unreachable, retrying…");
+  scheduleReconnect();
+}
+
+function setFinal(pill, text) {
+  state.final = { text, bad: true };
+  clearTimeout(state.reconnectTimer);
+  setConn("bad", pill);
+  showBanner(text, true);
+  document.body.dataset.final = "true";
 }
 
 function scheduleReconnect() {
@@ -113,13 +202,36 @@ function send(obj) {
 function onMessage(text) {
   let msg;
   try { msg = JSON.parse(text); } catch { return; }
-  if (msg.type === "state") {
+  if (msg.type === "scene") {
+    setScene(msg);
+  } else if (msg.type === "state") {
     state.latest = msg;
+    // A storage fault (disk full, database gone) is the operator's to see at once.
+    const alerts = msg.alerts || [];
+    if (alerts.length) showBanner(`Storage: ${alerts.join(" ")}`, true);
+    else if (state.alertShown) showBanner("");
+    state.alertShown = alerts.length > 0;
+    if (msg.run_status === "finished" && token && state.everConnected) {
+      // Nothing more to drive: say so once and stop, rather than reconnect to a closed run.
+      setFinal(...LINK_FINAL.finished);
+      if (state.socket) state.socket.close();
+    }
+    noteAck(msg.seq);
+  } else if (msg.type === "control") {
+    // One console controls a run; another tab of it only watches until it takes over.
+    state.role = msg.role;
+    if (msg.role === "controller") setConn("ok", "connected");
+    else setConn("warn", "viewer · click to take over");
   } else if (msg.type === "pong") {
     state.rttMs = performance.now() - msg.t_ms;
+    $("rtt").textContent = `${state.rttMs.toFixed(0)} ms`;
   } else if (msg.type === "error") {
     console.warn("server refused a frame:", msg.detail);
   }
+}
+
+function takeOver() {
+  if (state.role === "viewer") send({ type: "takeover" });
 }
 
 function ping() {
@@ -195,6 +307,8 @@ function onKey(event, down) {
     return;
   }
   if (down) {
+    // A key's press is latched at once (not at the next send), auto-repeat is not a press.
+    if (code in KEY_BUTTONS && !event.repeat && !state.keys.has(code)) state.presses[KEY_BUTTONS[code]] += 1;
     state.keys.add(code);
     // Escape raises the e-stop even when the console is not sending snapshots.
     if (code === "Escape") raiseEstop();
@@ -216,6 +330,7 @@ function updateSource(pad) {
 
 // Why the console is not sending right now, or null when it is.
 function pauseReason() {
+  if (state.final) return state.final;
   if (!state.connected) return { text: "Not connected to the robot — input is not sent. Reconnecting…", bad: true };
   if (document.hidden) return { text: "Console hidden — input paused.", bad: false };
   if (state.source === "lost") {
@@ -308,16 +423,33 @@ function renderTop(top) {
   }
 }
 
-// Top-down map in the base frame: x forward is drawn up, y left is drawn left. Table and bin are
-// the simulator's scene geometry (riso_control/sim/world.py SceneGeometry).
-const MAP = { xMin: 0.0, xMax: 0.85, yMin: -0.65, yMax: 0.45 };
+// Top-down map in the base frame: x forward is drawn up, y left is drawn left. The table and the
+// bin are the station's (the socket's first message, `scene`: riso_control/scene.py via the
+// server), never a copy kept here; the map spans them and the arm's base with a 5 cm margin.
 // One map unit is one centimetre, so the table keeps its true proportions.
+const MAP_MARGIN_M = 0.05;
+let MAP = null;
+function setScene(scene) {
+  const areas = [scene.table, scene.bin];
+  MAP = {
+    xMin: Math.min(0, ...areas.map((a) => a.x_min_m)),
+    xMax: Math.max(...areas.map((a) => a.x_max_m)) + MAP_MARGIN_M,
+    yMin: Math.min(...areas.map((a) => a.y_min_m)) - MAP_MARGIN_M,
+    yMax: Math.max(0, ...areas.map((a) => a.y_max_m)) + MAP_MARGIN_M,
+  };
+  state.scene = scene;
+  const width = (MAP.yMax - MAP.yMin) * 100;
+  const height = (MAP.xMax - MAP.xMin) * 100;
+  $("map").setAttribute("viewBox", `0 0 ${width.toFixed(2)} ${height.toFixed(2)}`);
+  // The table and bin at once, before any state (a ready run, or another run on the robot).
+  renderMap(state.latest);
+}
 function mapXY(x, y) {
   return [(MAP.yMax - y) * 100, (MAP.xMax - x) * 100];
 }
-function rect(x0, x1, y0, y1, cls) {
-  const [ax, ay] = mapXY(x1, y1);
-  const [bx, by] = mapXY(x0, y0);
+function rect(area, cls) {
+  const [ax, ay] = mapXY(area.x_max_m, area.y_max_m);
+  const [bx, by] = mapXY(area.x_min_m, area.y_min_m);
   return `<rect class="${cls}" x="${ax}" y="${ay}" width="${bx - ax}" height="${by - ay}" rx="1"/>`;
 }
 let mapShown = true;
@@ -348,29 +480,33 @@ function placeLabels(items) {
   return out;
 }
 function renderMap(msg) {
-  if (!mapShown) return;
+  if (!mapShown || !state.scene) return;
+  const scene = state.scene;
   const parts = [
     "<style>.table{fill:#1d2733;stroke:#3a4a5e;stroke-width:.4}.bin{fill:#2a2030;stroke:#a27bd6;stroke-width:.4}",
     ".obj{fill:#5b9bff}.obj.soft{fill:#ffb86b}.ee{fill:none;stroke:#5fd68a;stroke-width:.8}",
     ".base{fill:#3a4a5e}text{font:2.2px sans-serif;fill:#c8d2df}</style>",
-    rect(0.2, 0.8, -0.4, 0.4, "table"),
-    rect(0.3, 0.54, -0.6, -0.42, "bin"),
+    rect(scene.table, "table"),
+    rect(scene.bin, "bin"),
   ];
   const [rx, ry] = mapXY(0, 0);
   parts.push(`<circle class="base" cx="${rx}" cy="${ry}" r="5"/>`);
   const items = [];
-  for (const o of msg.objects ?? []) {
+  for (const o of msg?.objects ?? []) {
     if (o.status !== "table" || !o.centre_m) continue;
     const [cx, cy] = mapXY(o.centre_m[0], o.centre_m[1]);
     items.push({ cx, cy, name: o.name });
     parts.push(`<circle class="obj ${o.grasp === "soft" ? "soft" : ""}" cx="${cx}" cy="${cy}" r="1.5"><title>${escapeXml(o.name)} (${escapeXml(o.grasp)})</title></circle>`);
   }
   parts.push(...placeLabels(items));
-  const [ex, ey] = mapXY(msg.ee[0], msg.ee[1]);
-  parts.push(`<circle class="ee" cx="${ex}" cy="${ey}" r="2.6"/><circle fill="#5fd68a" cx="${ex}" cy="${ey}" r=".7"/>`);
-  const [bx, by] = mapXY(0.32, -0.44);
+  if (msg?.ee) {
+    const [ex, ey] = mapXY(msg.ee[0], msg.ee[1]);
+    parts.push(`<circle class="ee" cx="${ex}" cy="${ey}" r="2.6"/><circle fill="#5fd68a" cx="${ex}" cy="${ey}" r=".7"/>`);
+  }
+  // Labels inside the bin's and the table's far corners.
+  const [bx, by] = mapXY(scene.bin.x_min_m + 0.02, scene.bin.y_max_m - 0.02);
   parts.push(`<text x="${bx}" y="${by - 1.5}">bin</text>`);
-  const [tx, ty] = mapXY(0.8, 0.4);
+  const [tx, ty] = mapXY(scene.table.x_max_m, scene.table.y_max_m);
   parts.push(`<text x="${tx + 1}" y="${ty - 1}">table (forward ↑)</text>`);
   $("map").innerHTML = parts.join("");
 }
@@ -420,51 +556,193 @@ function renderInput(snapshot, pad) {
 }
 
 // ------------------------------------------------------------------------------------------------
-// The frame loop: poll the pad, send one snapshot, render the newest state.
+// The input clock: poll every POLL_MS, send every SEND_PERIOD_MS, independent of drawing.
 
-function frame() {
+function poll() {
   const pad = findPad();
   updateSource(pad);
-  const snapshot = state.source === "gamepad" ? padSnapshot(pad)
-    : state.source === "keyboard" ? keyboardSnapshot() : null;
-
-  const reason = pauseReason();
-  if (reason === null && snapshot) {
-    state.seq += 1;
-    send({ type: "gamepad", seq: state.seq, t_ms: performance.now(), ...snapshot });
+  state.pad = pad;
+  let snapshot = null;
+  if (state.source === "gamepad") {
+    snapshot = padSnapshot(pad);
+    for (let i = 0; i < N_BUTTONS; i++) {
+      const down = snapshot.buttons[i] >= 0.5;
+      if (down && !state.padDown[i]) state.presses[i] += 1;
+      state.padDown[i] = down;
+    }
+  } else {
+    state.padDown.fill(false);
+    if (state.source === "keyboard") snapshot = keyboardSnapshot();
   }
-  sendStatus();
+  state.snapshot = snapshot;
 
+  const now = performance.now();
+  if (now >= state.nextSendMs) {
+    // A drift-free schedule: the next slot follows the last one, so slots a late timer missed
+    // are caught up by the next polls (one frame each, never a burst); only a stall longer than
+    // the server's input timeout restarts the schedule from now.
+    const behind = now - state.nextSendMs > GAP_WARN_MS;
+    state.nextSendMs = behind ? now + SEND_PERIOD_MS : state.nextSendMs + SEND_PERIOD_MS;
+    sendInput(snapshot, now);
+  }
+}
+
+function sendInput(snapshot, now) {
+  sendStatus();
+  if (pauseReason() !== null || !snapshot) {
+    // A pause is not a slow console: the rate is measured again from when sending resumes.
+    state.sendingSince = null;
+    state.sendTimes = [];
+    return;
+  }
+  state.seq += 1;
+  const frame = { type: "gamepad", seq: state.seq, t_ms: now, ...snapshot, presses: state.presses.slice() };
+  if (!send(frame)) return;
+  if (state.sendingSince == null) state.sendingSince = now;
+  state.sentAt.set(state.seq, now);
+  state.sendTimes.push(now);
+  // Only recent sends matter for the latency; older unanswered ones are forgotten.
+  if (state.sentAt.size > 4 * SEND_HZ) state.sentAt.delete(state.sentAt.keys().next().value);
+}
+
+// The server's state names the last input seq its loop applied: the time since that frame was
+// sent is the operator's real input-to-state latency (socket, loop tick and state stream).
+function noteAck(seq) {
+  if (!Number.isInteger(seq) || seq <= state.lastAckSeq) return;
+  state.lastAckSeq = seq;
+  const sent = state.sentAt.get(seq);
+  if (sent === undefined) return;
+  const now = performance.now();
+  state.latencies.push([now, now - sent]);
+  for (const old of state.sentAt.keys()) {
+    if (old > seq) break;
+    state.sentAt.delete(old);
+  }
+}
+
+function inputStats(now) {
+  const since = now - STATS_WINDOW_MS;
+  while (state.sendTimes.length && state.sendTimes[0] < since) state.sendTimes.shift();
+  while (state.latencies.length && state.latencies[0][0] < since) state.latencies.shift();
+  const times = state.sendTimes;
+  let maxGap = 0;
+  for (let i = 1; i < times.length; i++) maxGap = Math.max(maxGap, times[i] - times[i - 1]);
+  if (times.length) maxGap = Math.max(maxGap, now - times[times.length - 1]);
+  const sorted = state.latencies.map((l) => l[1]).sort((a, b) => a - b);
+  const p95 = sorted.length ? sorted[Math.min(sorted.length - 1, Math.floor(0.95 * sorted.length))] : null;
+  // Measured over the time frames have been going out, so a fresh connection is no "slow" one.
+  const window = Math.min(STATS_WINDOW_MS, now - (state.sendingSince ?? now));
+  const rateHz = window > 500 ? (times.length / window) * 1000 : null;
+  return { rateHz, p95, maxGap, sending: times.length > 0 };
+}
+
+function renderInputStats() {
+  const now = performance.now();
+  const s = inputStats(now);
+  const rate = $("send-rate");
+  const lat = $("latency");
+  rate.textContent = s.rateHz == null ? "—" : `${s.rateHz.toFixed(0)}/${SEND_HZ} Hz`;
+  lat.textContent = s.p95 == null ? "—" : `${s.p95.toFixed(0)} ms`;
+  rate.dataset.hz = s.rateHz == null ? "" : String(s.rateHz);
+  lat.dataset.ms = s.p95 == null ? "" : String(s.p95);
+  const problems = [];
+  if (s.sending && s.rateHz != null && s.rateHz < RATE_WARN_FRACTION * SEND_HZ) problems.push(`input sent at ${s.rateHz.toFixed(0)} of ${SEND_HZ} frames/s`);
+  if (s.sending && s.maxGap > GAP_WARN_MS) problems.push(`a ${s.maxGap.toFixed(0)} ms gap in the input`);
+  if (s.p95 != null && s.p95 > LATENCY_WARN_MS) problems.push(`input-to-state latency ${s.p95.toFixed(0)} ms`);
+  const warn = $("input-warn");
+  warn.textContent = problems.length ? `Input degraded: ${problems.join(", ")} — the arm may respond late.` : "";
+  warn.classList.toggle("hidden", problems.length === 0);
+  $("input-stats").classList.toggle("bad", problems.length > 0);
+}
+
+// Drawing: only what the operator sees, at whatever rate the browser manages.
+function draw() {
+  const reason = pauseReason();
   if (reason) showBanner(reason.text, reason.bad);
   else if (state.latest && state.latest.estop) showBanner("E-stop latched — the arm holds still until the experimenter resets it.", true);
   else showBanner(null);
 
-  if (state.latest) renderState(state.latest);
-  $("latency").textContent = state.rttMs == null ? "—" : `${state.rttMs.toFixed(0)} ms`;
-  renderInput(snapshot, pad);
-  requestAnimationFrame(frame);
+  // Only what changed is redrawn, and the figures five times a second: drawing shares the main
+  // thread with the input clock.
+  if (state.latest && state.latest !== state.drawn) {
+    renderState(state.latest);
+    state.drawn = state.latest;
+  }
+  const now = performance.now();
+  if (now - (state.statsDrawnMs ?? 0) > 200) {
+    renderInputStats();
+    state.statsDrawnMs = now;
+  }
+  const inputKey = JSON.stringify([state.source, state.snapshot, state.pad && state.pad.id]);
+  if (inputKey !== state.inputDrawn) {
+    renderInput(state.snapshot, state.pad);
+    state.inputDrawn = inputKey;
+  }
+  requestAnimationFrame(draw);
 }
 
-function setupViewer() {
-  const raw = params.get("viewer") || window.RISO_VIEWER_URL;
-  let url = null;
+function showViewer(url) {
+  const frameEl = $("viewer");
+  frameEl.src = url;
+  frameEl.classList.remove("hidden");
+  $("map").classList.add("hidden");
+  mapShown = false;
+  $("view-note").textContent = "";
+}
+
+function showMapOnly(note) {
+  $("viewer").classList.add("hidden");
+  $("map").classList.remove("hidden");
+  mapShown = true;
+  $("view-note").textContent = note;
+}
+
+// The 3D view is served by this server behind the run's operator token: the page asks for a
+// session (the token goes in a header, never into the frame's address) and frames it from the
+// view's own origin (this host, another port: server/viewer/origin.py). A frame of the page's
+// own origin would render in this page's process, and a software-rendered view there starved
+// the input clock to 1-2 polls a second; another origin renders in another process, because
+// this page is served with `Origin-Agent-Cluster: ?1`.
+async function setupViewer() {
+  const raw = params.get("viewer");
   if (raw) {
     try {
       const parsed = new URL(raw, location.href);
       // Only web pages may be framed: a javascript: or data: URL from a link is refused.
-      if (parsed.protocol === "http:" || parsed.protocol === "https:") url = parsed.href;
-    } catch { url = null; }
+      if (parsed.protocol === "http:" || parsed.protocol === "https:") { showViewer(parsed.href); return; }
+    } catch { /* fall through to the server's own view */ }
   }
-  if (url) {
-    const frameEl = $("viewer");
-    frameEl.src = url;
-    frameEl.classList.remove("hidden");
-    $("map").classList.add("hidden");
-    mapShown = false;
-    $("view-note").textContent = "";
-  } else {
-    $("view-note").textContent = "3D view not configured (add ?viewer=<viser URL>): showing the top-down map.";
+  if (!window.RISO_VIEWER_PATH || !token) {
+    showMapOnly("3D view not available: showing the top-down map.");
+    return;
   }
+  let session;
+  try {
+    const resp = await fetch(`${window.RISO_VIEWER_PATH}session`, {
+      method: "POST", headers: { Authorization: `Bearer ${token}` }, credentials: "same-origin",
+    });
+    if (!resp.ok) throw new Error(`HTTP ${resp.status}`);
+    session = await resp.json();
+  } catch (err) {
+    showMapOnly(`3D view unavailable (${err.message}): showing the top-down map.`);
+    return;
+  }
+  if (!session.view_url) {
+    // Never on this page's own origin (see above): the map keeps the input clock whole.
+    showMapOnly("3D view not served on its own port: showing the top-down map.");
+    return;
+  }
+  showViewer(session.view_url);
+  const toggle = $("view-top");
+  toggle.classList.remove("hidden");
+  toggle.addEventListener("click", async () => {
+    const top = toggle.getAttribute("aria-pressed") !== "true";
+    const resp = await fetch(`${session.url}camera`, {
+      method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ top_down: top }), credentials: "same-origin",
+    });
+    if (resp.ok) toggle.setAttribute("aria-pressed", String(top));
+  });
 }
 
 function main() {
@@ -484,9 +762,12 @@ function main() {
     sendStatus();
   });
   $("estop").addEventListener("click", raiseEstop);
+  $("conn").addEventListener("click", takeOver);
   setInterval(ping, PING_PERIOD_MS);
+  state.nextSendMs = performance.now();
+  setInterval(poll, POLL_MS);
   connect();
-  requestAnimationFrame(frame);
+  requestAnimationFrame(draw);
 }
 
 main();

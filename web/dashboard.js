@@ -13,7 +13,7 @@ const METRIC_LABELS = {
   grasp_distance_m: "Grasp distance (m)",
   input_time_s: "Input time (s)",
 };
-const EXPORTS = ["runs", "trials", "samples"].flatMap((kind) => ["csv", "json"].map((fmt) => ({ kind, fmt })));
+const EXPORTS = ["runs", "trials", "samples"].flatMap((kind) => ["csv", "json", "parquet"].map((fmt) => ({ kind, fmt })));
 
 const $ = (id) => document.getElementById(id);
 
@@ -29,6 +29,7 @@ const ui = {
   busy: false,
   editingTrial: null,
   figureUrls: [],
+  scene: null,  // the station's table and bin (GET /api/scene), from sign-in on
 };
 
 // ------------------------------------------------------------------------------------------------
@@ -91,6 +92,7 @@ function signOut(reason) {
   sessionStorage.removeItem(TOKEN_KEY);
   ui.token = null;
   stopPolling();
+  hideView();
   $("app").classList.add("hidden");
   $("gate").classList.remove("hidden");
   const err = $("gate-error");
@@ -110,6 +112,7 @@ async function signIn(token) {
   $("gate").classList.add("hidden");
   $("app").classList.remove("hidden");
   ui.studies = await res.json();
+  ui.scene = await api("GET", "/api/scene");
   renderStudies();
   if (ui.studies.length) await selectStudy(ui.studies[ui.studies.length - 1].id);
   pollLoop();
@@ -133,8 +136,11 @@ function renderStudies() {
     b.type = "button";
     b.setAttribute("aria-current", String(ui.study && ui.study.id === s.id));
     b.innerHTML = `<span></span><span class="muted"></span>`;
+    // Two studies may share a name: the id and creation date tell them apart.
     b.children[0].textContent = s.name;
-    b.children[1].textContent = `${s.participants} p.`;
+    const created = s.created_at ? parseTime(s.created_at).toISOString().slice(0, 10) : "";
+    b.children[1].textContent = `#${s.id}${created ? ` · ${created}` : ""} · ${s.participants} p.`;
+    b.title = `${s.name} — study #${s.id}${created ? `, created ${created}` : ""}`;
     b.addEventListener("click", () => guarded(() => selectStudy(s.id)));
     li.append(b);
     list.append(li);
@@ -190,7 +196,7 @@ function renderRoster() {
       const chip = document.createElement("button");
       chip.type = "button";
       chip.className = `chip ${r ? r.status : ""}`;
-      chip.textContent = r ? `#${id} ${r.condition} · ${r.status}` : `#${id}`;
+      chip.textContent = r ? `#${id} ${r.condition} · ${r.status}${r.station ? ` · ${r.station}` : ""}${r.data_complete === false ? " · incomplete" : ""}` : `#${id}`;
       chip.addEventListener("click", () => guarded(() => openRun(id)));
       chips.append(chip);
     }
@@ -211,12 +217,16 @@ function renderRoster() {
   }
 }
 
-async function createRun(p) {
-  const run = await api("POST", `/api/participants/${p.id}/runs`, { condition: p.next_condition });
-  // The operator token is shown by the server only once; keep it for this browser session.
+function keepToken(run) {
+  // The server shows an operator token only once (or when re-issued); keep it for this session.
   const tokens = JSON.parse(sessionStorage.getItem(RUN_TOKENS_KEY) || "{}");
   tokens[run.id] = run.operator_token;
   sessionStorage.setItem(RUN_TOKENS_KEY, JSON.stringify(tokens));
+}
+
+async function createRun(p) {
+  const run = await api("POST", `/api/participants/${p.id}/runs`, { condition: p.next_condition });
+  keepToken(run);
   say(`Run #${run.id} (${run.condition}) created for ${p.code}.`);
   await refreshRoster();
   await openRun(run.id);
@@ -266,9 +276,11 @@ function renderRun() {
   status.textContent = run.status;
   status.className = `pill ${run.status === "finished" ? "ok" : run.status === "running" ? "warn" : run.status === "ready" ? "warn" : "bad"}`;
   $("run-participant").textContent = run.participant;
-  $("run-condition").textContent = run.condition;
+  $("run-condition").textContent = run.condition + (run.station ? ` · station ${run.station}` : "") +
+    (run.data_complete === false ? ` · INCOMPLETE: ticks ${run.gaps.filter((g) => g.kind === "lost").map((g) => `${g.first_tick}–${g.last_tick}`).join(", ")} missing` : "");
   const token = operatorToken(run.id);
-  $("run-token").textContent = token ?? "shown only when the run was created";
+  const open = run.status === "ready" || run.status === "running";
+  $("run-token").textContent = token ?? (open ? "not in this browser: press “New console link”" : "— (run closed)");
   const link = $("run-console");
   if (token) {
     link.href = `/console?token=${encodeURIComponent(token)}`;
@@ -277,7 +289,11 @@ function renderRun() {
     link.removeAttribute("href");
     link.textContent = "—";
   }
-  $("copy-console").classList.toggle("hidden", !token);
+  $("copy-console").classList.toggle("hidden", !token || !open);
+  $("new-link").classList.toggle("hidden", !open);
+  $("new-link").disabled = ui.busy;
+  $("run-restart").classList.toggle("hidden", !(run.status === "interrupted" || run.status === "aborted"));
+  $("run-restart").disabled = ui.busy;
   const ready = run.status === "ready";
   const running = run.status === "running";
   $("run-start").disabled = ui.busy || !(ready || run.status === "interrupted");
@@ -288,7 +304,9 @@ function renderRun() {
   const current = run.trials.find((t) => t.ended_t_s == null);
   const elapsed = runElapsed(run);
   $("live-trial").textContent = `${Math.min(run.next_object_index + (current ? 1 : 0), run.n_objects)} / ${run.n_objects}`;
-  $("live-object").textContent = current ? `${current.object} (${current.grasp})` : "—";
+  // The object is known only once it is lifted; before that the trial has no object yet.
+  $("live-object").textContent = !current ? "—" : current.object
+    ? (current.grasp ? `${current.object} (${current.grasp})` : current.object) : "not yet lifted";
   $("live-run-time").textContent = clock(elapsed);
   $("live-trial-time").textContent = current && elapsed != null ? clock(elapsed - current.started_t_s) : "—";
   renderTrials(run.trials);
@@ -381,7 +399,7 @@ async function refreshState() {
     const s = await api("GET", `/api/runs/${ui.run.id}/state`);
     $("live-force").textContent = `${s.force_n.toFixed(1)} N`;
     $("live-pressure").textContent = `${s.pressure_psi.toFixed(1)} / ${s.pressure_setpoint_psi.toFixed(1)} psi`;
-    $("live-mode").textContent = `${cap(s.mode)} · ${s.alpha.toFixed(2)}`;
+    $("live-mode").textContent = `${cap(s.mode)} · α ${s.alpha.toFixed(2)}`;
     $("live-robot").textContent = s.estop ? "E-STOP" : s.input_fresh ? "driven" : "holding";
   } catch (err) {
     // 409: the run is not the one loaded on the robot (not started yet, or simulated).
@@ -415,8 +433,10 @@ async function pollLoop() {
   try {
     const l = await api("GET", "/api/loop");
     const el = $("loop-status");
-    el.textContent = l.estop ? "robot: E-STOP" : `robot: ${l.run_id ? `run #${l.run_id} ${l.run_status}` : "idle"}`;
-    el.className = `pill ${l.estop ? "bad" : l.run_status === "running" ? "ok" : "warn"}`;
+    const alerts = l.alerts || [];
+    el.textContent = (l.estop ? "robot: E-STOP" : `robot: ${l.run_id ? `run #${l.run_id} ${l.run_status}` : "idle"}`) +
+      (l.station ? ` · ${l.station}` : "") + (alerts.length ? ` · STORAGE: ${alerts.join("; ")}` : "");
+    el.className = `pill ${l.estop || alerts.length ? "bad" : l.run_status === "running" ? "ok" : "warn"}`;
   } catch {
     // The loop status is a convenience; the next poll tries again.
   }
@@ -462,40 +482,68 @@ async function simulate() {
 // ------------------------------------------------------------------------------------------------
 // Setup sheet: where each object goes, as a top-down map and a table of coordinates.
 
-// Scene geometry of the simulator and the study table (riso_control/sim/world.py SceneGeometry).
-const TABLE = { xMin: 0.2, xMax: 0.8, yMin: -0.4, yMax: 0.4 };
-const BIN = { xMin: 0.3, xMax: 0.54, yMin: -0.6, yMax: -0.42 };
+// The table and the bin are the station's (GET /api/scene: riso_control/scene.py), fetched once
+// at sign-in, so that the sheet is drawn from what the runs use, never from a copy here.
+function area(a) {
+  return { xMin: a.x_min_m, xMax: a.x_max_m, yMin: a.y_min_m, yMax: a.y_max_m };
+}
 
-function sheetSvg(layout, grasps) {
+function sheetSvg(layout, grasps, scene) {
+  const TABLE = area(scene.table);
+  const BIN = area(scene.bin);
   // Drawn as the experimenter sees it standing behind the robot: x (forward) up, y (left) left.
-  const pad = 0.05;
-  const x0 = 0.0, x1 = TABLE.xMax + pad, y0 = BIN.yMin - pad, y1 = TABLE.yMax + pad;
-  const W = 500, H = Math.round(W * (x1 - x0) / (y1 - y0));
-  const px = (x, y) => [((y1 - y) / (y1 - y0)) * W, ((x1 - x) / (x1 - x0)) * H];
+  // The drawing keeps a margin for the axis labels, so nothing is clipped or drawn over: x is
+  // labelled on the left edge, y along the bottom, every 10 cm, and the grid runs both ways so
+  // that either coordinate can be measured off the sheet with a ruler.
+  const pad = 0.04;
+  // The drawing spans the robot base (x = 0), the table and the bin, wherever the bin stands.
+  const x0 = Math.min(-0.1, TABLE.xMin, BIN.xMin), x1 = Math.max(TABLE.xMax, BIN.xMax) + pad;
+  const y0 = Math.min(TABLE.yMin, BIN.yMin) - pad, y1 = Math.max(TABLE.yMax, BIN.yMax) + pad;
+  const ML = 58, MB = 44, MT = 14, MR = 14;          // margins for the labels [px]
+  const W = 520, H = Math.round(W * (x1 - x0) / (y1 - y0));
+  const px = (x, y) => [ML + ((y1 - y) / (y1 - y0)) * W, MT + ((x1 - x) / (x1 - x0)) * H];
   const box = (b, cls) => {
     const [ax, ay] = px(b.xMax, b.yMax);
     const [bx, by] = px(b.xMin, b.yMin);
     return `<rect class="${cls}" x="${ax}" y="${ay}" width="${bx - ax}" height="${by - ay}"/>`;
   };
   const out = [
-    `<svg viewBox="0 0 ${W} ${H}" role="img" aria-label="Top-down map of the table with numbered object positions" xmlns="http://www.w3.org/2000/svg">`,
+    `<svg viewBox="0 0 ${ML + W + MR} ${MT + H + MB}" role="img" aria-label="Top-down map of the table with numbered object positions, a 10 cm grid labelled in x and y" xmlns="http://www.w3.org/2000/svg">`,
     "<style>.t{fill:#f3efe6;stroke:#7b6f5a;stroke-width:2}.b{fill:#efe7fb;stroke:#7a56b8;stroke-width:2}",
     ".o{fill:#1f5fbf}.o.soft{fill:#c25e00}.n{font:bold 11px sans-serif;fill:#fff;text-anchor:middle;dominant-baseline:central}",
-    ".l{font:12px sans-serif;fill:#333}.g{stroke:#ccc;stroke-width:1}</style>",
+    ".l{font:12px sans-serif;fill:#333}.ax{font:bold 12px sans-serif;fill:#333}.g{stroke:#bbb;stroke-width:1}.g0{stroke:#777;stroke-width:1.5}</style>",
     box(TABLE, "t"), box(BIN, "b"),
   ];
-  // A 10 cm grid so that positions can be measured off the sheet with a ruler.
-  for (let x = 0.2; x <= 0.8001; x += 0.1) {
-    const [a, ay] = px(x, TABLE.yMax); const [b] = px(x, TABLE.yMin);
-    out.push(`<line class="g" x1="${a}" y1="${ay}" x2="${b}" y2="${ay}"/><text class="l" x="${b + 4}" y="${ay + 4}">x ${x.toFixed(1)}</text>`);
+  const [left] = px(0, y1);
+  const [right] = px(0, y0);
+  const [, top] = px(x1, 0);
+  const [, bottom] = px(x0, 0);
+  const steps = (lo, hi) => {
+    const out = [];
+    for (let k = Math.ceil(lo * 10 - 1e-9); k <= Math.floor(hi * 10 + 1e-9); k++) out.push(k / 10);
+    return out;
+  };
+  // x: horizontal lines, labelled in the left margin.
+  for (const x of steps(x0, x1)) {
+    const [, y] = px(x, 0);
+    out.push(`<line class="${x === 0 ? "g0" : "g"}" x1="${left}" y1="${y}" x2="${right}" y2="${y}"/>`);
+    out.push(`<text class="l" x="${ML - 6}" y="${y + 4}" text-anchor="end">${x.toFixed(1)}</text>`);
   }
+  // y: vertical lines, labelled below the drawing.
+  for (const y of steps(y0, y1)) {
+    const [x] = px(0, y);
+    out.push(`<line class="${y === 0 ? "g0" : "g"}" x1="${x}" y1="${top}" x2="${x}" y2="${bottom}"/>`);
+    out.push(`<text class="l" x="${x}" y="${bottom + 15}" text-anchor="middle">${y.toFixed(1)}</text>`);
+  }
+  out.push(`<text class="ax" x="0" y="0" text-anchor="middle" transform="translate(14 ${MT + H / 2}) rotate(-90)">x (m), forward →</text>`);
+  out.push(`<text class="ax" x="${ML + W / 2}" y="${bottom + 34}" text-anchor="middle">← y (m), to the robot's left</text>`);
   const [bx, by] = px(0, 0);
-  out.push(`<circle cx="${bx}" cy="${by}" r="16" fill="#9aa5b4"/><text class="l" x="${bx + 20}" y="${by - 4}">robot base (0, 0)</text>`);
-  const [lx, ly] = px(BIN.xMax, BIN.yMax);
-  out.push(`<text class="l" x="${lx + 4}" y="${ly + 16}">bin</text>`);
+  out.push(`<circle cx="${bx}" cy="${by}" r="14" fill="#9aa5b4"/><text class="l" x="${bx + 18}" y="${by + 4}">robot base (0, 0)</text>`);
+  const [cx, cy] = px((BIN.xMin + BIN.xMax) / 2, (BIN.yMin + BIN.yMax) / 2);
+  out.push(`<text class="ax" x="${cx}" y="${cy + 4}" text-anchor="middle">bin</text>`);
   layout.forEach((p, i) => {
-    const [cx, cy] = px(p.x_m, p.y_m);
-    out.push(`<circle class="o ${grasps[p.name] === "soft" ? "soft" : ""}" cx="${cx}" cy="${cy}" r="10"/><text class="n" x="${cx}" y="${cy}">${i + 1}</text>`);
+    const [ox, oy] = px(p.x_m, p.y_m);
+    out.push(`<circle class="o ${grasps[p.name] === "soft" ? "soft" : ""}" cx="${ox}" cy="${oy}" r="10"/><text class="n" x="${ox}" y="${oy}">${i + 1}</text>`);
   });
   out.push("</svg>");
   return out.join("");
@@ -509,7 +557,7 @@ function renderSheet() {
     return `<tr><td class="num">${i + 1}</td><td>${esc(p.name)}</td><td>${esc(grasps[p.name] ?? "")}</td>`
       + `<td class="num">${(p.x_m * 100).toFixed(1)}</td><td class="num">${(p.y_m * 100).toFixed(1)}</td><td class="num">${yaw.toFixed(0)}°</td></tr>`;
   }).join("");
-  const html = `<div class="sheet">${sheetSvg(run.layout, grasps)}
+  const html = `<div class="sheet">${sheetSvg(run.layout, grasps, ui.scene)}
     <div><p class="muted">Run #${run.id} · ${esc(run.participant)} · ${esc(run.condition)} · seed ${run.seed}.
     Base frame: x forward from the robot base, y to its left, in cm.</p>
     <table><thead><tr><th class="num">#</th><th>Object</th><th>Grasp</th><th class="num">x (cm)</th><th class="num">y (cm)</th><th class="num">yaw</th></tr></thead>
@@ -545,7 +593,27 @@ async function refreshResults() {
   if (!ui.study) return;
   const r = await api("GET", `/api/studies/${ui.study.id}/results`);
   const conds = r.conditions;
-  $("results-info").textContent = `${r.participants} participant(s) with finished runs`;
+  const partial = r.partial ?? [];
+  const code = r.provenance?.code?.git_commit ?? r.provenance?.code?.package_version;
+  $("results-info").textContent = `${r.participants} participant(s) with both conditions finished`
+    + (partial.length ? ` · ${partial.length} partial (left out of the paired tests)` : "")
+    + (code ? ` · code ${String(code).slice(0, 10)}` : "");
+  const pbox = $("results-partial");
+  pbox.replaceChildren();
+  pbox.classList.toggle("hidden", partial.length === 0);
+  if (partial.length) {
+    const h = document.createElement("strong");
+    h.textContent = "Partial participants, not in the paired tests: ";
+    pbox.append(h);
+    const ul = document.createElement("ul");
+    for (const p of partial) {
+      const li = document.createElement("li");
+      li.dataset.participant = p.participant;
+      li.textContent = `${p.participant} (partial) — ${p.reason}`;
+      ul.append(li);
+    }
+    pbox.append(ul);
+  }
 
   const po = $("per-object");
   po.tHead.innerHTML = `<tr><th>Object</th><th>Grasp</th>${conds.map((c) => `<th class="num cond">${esc(c)}</th>`).join("")}</tr>`;
@@ -554,15 +622,20 @@ async function refreshResults() {
     return `<td class="num">${v == null ? "—" : `${Math.round(v * 100)} %`}</td>`;
   }).join("")}</tr>`).join("");
 
+  // The sign convention: t, d_z and the interval are of the difference the analysis names.
+  const anyMetric = Object.values(r.metrics)[0] ?? {};
+  const diff = (anyMetric.diff ?? `${conds[0]} - ${conds[1]}`).replace(" - ", " − ");
+  $("sign-note").textContent = `t, dz and the 95 % CI are of ${diff} (paired, per participant): a positive value means ${diff.split(" − ")[0]} is higher. Normality: Shapiro–Wilk p of the differences; Wilcoxon signed-rank p as the test that does not assume it; n for 80 % power at the observed dz.`;
   const mt = $("metrics");
-  mt.tHead.innerHTML = `<tr><th>Metric</th>${conds.map((c) => `<th class="num cond">${esc(c)}</th>`).join("")}<th class="num">t</th><th class="num">df</th><th class="num">p</th><th class="num">d<sub>z</sub></th><th class="num">95 % CI</th></tr>`;
+  mt.tHead.innerHTML = `<tr><th>Metric</th>${conds.map((c) => `<th class="num cond">${esc(c)}</th>`).join("")}<th class="num" title="${esc(diff)}">t <span class="sign">(${esc(diff)})</span></th><th class="num">df</th><th class="num">p</th><th class="num">d<sub>z</sub> <span class="sign">(${esc(diff)})</span></th><th class="num">95 % CI</th><th class="num" title="Shapiro–Wilk p of the paired differences">Shapiro p</th><th class="num" title="Wilcoxon signed-rank test">Wilcoxon p</th><th class="num" title="participants for 80 % power at the observed dz">n for 80 %</th></tr>`;
   mt.tBodies[0].innerHTML = Object.entries(r.metrics).map(([name, m]) => {
     const cells = conds.map((c) => {
       const s = m[c] ?? {};
       return `<td class="num">${num(s.mean)} ± ${num(s.se)}</td>`;
     }).join("");
     const ci = Array.isArray(m.ci95) ? `[${num(m.ci95[0], 2)}, ${num(m.ci95[1], 2)}]` : "—";
-    return `<tr data-metric="${esc(name)}"><td>${esc(METRIC_LABELS[name] ?? name)}</td>${cells}<td class="num">${num(m.t, 2)}</td><td class="num">${m.df ?? "—"}</td><td class="num">${pValue(m.p)}</td><td class="num">${num(m.dz, 2)}</td><td class="num">${ci}</td></tr>`;
+    const power = m.n_for_80_power == null ? "—" : String(m.n_for_80_power);
+    return `<tr data-metric="${esc(name)}"><td>${esc(METRIC_LABELS[name] ?? name)}</td>${cells}<td class="num">${num(m.t, 2)}</td><td class="num">${m.df ?? "—"}</td><td class="num">${pValue(m.p)}</td><td class="num">${num(m.dz, 2)}</td><td class="num">${ci}</td><td class="num" data-stat="shapiro">${pValue(m.shapiro_p)}</td><td class="num" data-stat="wilcoxon">${pValue(m.wilcoxon?.p)}</td><td class="num" data-stat="power">${power}</td></tr>`;
   }).join("");
 
   await loadFigures();
@@ -600,6 +673,51 @@ function renderDownloads() {
 }
 
 // ------------------------------------------------------------------------------------------------
+// The 3D view: the admin's own session (POST /viewer/session with the admin token), so viser
+// gives this browser the Replay panel; operators' sessions never get it. The frame comes from
+// the view's own origin (server/viewer/origin.py): this page is served with
+// `Origin-Agent-Cluster: ?1`, so the view renders in another process and a software-rendered
+// view cannot stall the dashboard's polling and buttons (the e-stop among them).
+
+async function showView() {
+  const toggle = $("view-toggle");
+  toggle.disabled = true;
+  try {
+    const res = await fetch("/viewer/session", {
+      method: "POST", headers: { Authorization: `Bearer ${ui.token}` }, credentials: "same-origin",
+    });
+    if (!res.ok) {
+      const detail = (await res.json().catch(() => ({}))).detail;
+      throw new ApiError(res.status, res.status === 503 ? "the 3D view is not running on this server" : detail || res.statusText);
+    }
+    const session = await res.json();
+    if (!session.view_url) throw new ApiError(503, "the 3D view is not served on its own port");
+    $("dash-viewer").src = session.view_url;
+    // A tab of its own (its own process anyway) on this origin's session page.
+    $("view-tab").href = session.url;
+    $("view-tab").classList.remove("hidden");
+    $("dash-view").classList.remove("hidden");
+    $("view-status").textContent = "live · Replay in the view's panel";
+    toggle.textContent = "Hide 3D view";
+    toggle.setAttribute("aria-expanded", "true");
+  } catch (err) {
+    $("view-status").textContent = `3D view unavailable: ${err.message}`;
+  } finally {
+    toggle.disabled = false;
+  }
+}
+
+function hideView() {
+  // Unloading the frame stops its rendering and closes its socket.
+  $("dash-viewer").removeAttribute("src");
+  $("dash-view").classList.add("hidden");
+  $("view-tab").classList.add("hidden");
+  $("view-status").textContent = "live arm and belief; Replay for finished runs";
+  $("view-toggle").textContent = "Show 3D view";
+  $("view-toggle").setAttribute("aria-expanded", "false");
+}
+
+// ------------------------------------------------------------------------------------------------
 // Wiring
 
 function main() {
@@ -609,6 +727,10 @@ function main() {
     guarded(() => signIn($("gate-token").value.trim()));
   });
   $("sign-out").addEventListener("click", () => signOut(""));
+  $("view-toggle").addEventListener("click", () => {
+    if ($("view-toggle").getAttribute("aria-expanded") === "true") hideView();
+    else guarded(showView);
+  });
   $("study-form").addEventListener("submit", (e) => {
     e.preventDefault();
     guarded(async () => {
@@ -641,6 +763,22 @@ function main() {
   $("estop-all").addEventListener("click", estop);
   $("run-reset").addEventListener("click", () => guarded(async () => { await api("POST", "/api/estop/reset"); say("E-stop reset."); }));
   $("run-simulate").addEventListener("click", () => guarded(simulate));
+  $("new-link").addEventListener("click", () => guarded(async () => {
+    if (operatorToken(ui.run.id) && !confirm("Issue a new console link? The current link stops working.")) return;
+    const run = await api("POST", `/api/runs/${ui.run.id}/operator-token`);
+    keepToken(run);
+    ui.run = run;
+    renderRun();
+    say(`New console link for run #${run.id}: the old link no longer works.`);
+  }));
+  $("run-restart").addEventListener("click", () => guarded(async () => {
+    if (!confirm("Restart: a fresh run of the same condition replaces this one (kept on record).")) return;
+    const run = await api("POST", `/api/runs/${ui.run.id}/restart`);
+    keepToken(run);
+    say(`Run #${run.id} replaces run #${ui.run.id}.`);
+    await refreshRoster();
+    await openRun(run.id);
+  }));
   $("print-sheet").addEventListener("click", printSheet);
   $("copy-console").addEventListener("click", () => guarded(async () => {
     await navigator.clipboard.writeText($("run-console").href);

@@ -4,7 +4,7 @@ Revision ID: 0001
 Revises:
 Create Date: 2026-12-12
 
-Timestamps are plain ``DateTime(timezone=True)`` here; ``server.models.UTCDateTime`` only adds
+Timestamps are plain ``DateTime(timezone=True)`` here; ``server.db.models.UTCDateTime`` only adds
 Python-side conversion, so migrations do not import the models (they must stay frozen in time).
 """
 

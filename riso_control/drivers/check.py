@@ -13,6 +13,13 @@ from pathlib import Path
 import numpy as np
 
 from riso_control.drivers.base import DeviceError
+from riso_control.drivers.factory import (
+    make_arm,
+    make_camera,
+    make_gripper,
+    make_input,
+    make_regulator,
+)
 from riso_control.drivers.rig import RigConfig, RigError, load_rig
 
 log = logging.getLogger(__name__)
@@ -32,20 +39,8 @@ class DeviceReport:
 
 def _check_robot(rig: RigConfig) -> list[DeviceReport]:
     assert rig.robot is not None
-    cfg = rig.robot
-    if cfg.kind == "panda":
-        from riso_control.drivers.franka import PandaPyArm
-
-        arm_p = PandaPyArm(cfg.host)
-        with arm_p:
-            s = arm_p.read_state()
-        return [DeviceReport(arm_p.name, True, _arm_detail(s.q_rad, s.ee_position_m, s.t_s))]
-    from riso_control.drivers.franka import FrankaArm, FrankaHand
-
     reports: list[DeviceReport] = []
-    arm = FrankaArm(
-        cfg.host, relative_dynamics_factor=cfg.relative_dynamics_factor, realtime=cfg.realtime
-    )
+    arm = make_arm(rig.robot)
     try:
         with arm:
             s = arm.read_state()
@@ -56,7 +51,10 @@ def _check_robot(rig: RigConfig) -> list[DeviceReport]:
     except DeviceError as exc:
         reports.append(DeviceReport(arm.name, False, str(exc)))
     if rig.hand is not None:
-        hand = FrankaHand(cfg.host)
+        try:
+            hand = make_gripper(rig.robot)
+        except DeviceError as exc:
+            return [*reports, DeviceReport("Franka Hand", False, str(exc))]
         try:
             with hand:
                 g = hand.read_state()
@@ -79,13 +77,9 @@ def _arm_detail(q: np.ndarray, ee: np.ndarray, t_s: float) -> str:
 
 
 def _check_pressure(rig: RigConfig) -> DeviceReport:
-    from riso_control.drivers.pressure_serial import SerialPressureRegulator
-
     assert rig.pressure is not None
     cfg = rig.pressure
-    reg = SerialPressureRegulator(
-        cfg.port, cfg.calibration, baud=cfg.baud, max_rate_hz=cfg.max_rate_hz
-    )
+    reg = make_regulator(cfg)
     with reg:
         volts = cfg.calibration.volts_for(reg.commanded_psi)
         # The firmware never answers: "answered" means the port opened and took a frame.
@@ -99,17 +93,8 @@ def _check_pressure(rig: RigConfig) -> DeviceReport:
 
 
 def _check_camera(rig: RigConfig) -> DeviceReport:
-    from riso_control.drivers.realsense import RealSenseCamera
-
     assert rig.camera is not None
-    cfg = rig.camera
-    cam = RealSenseCamera(
-        cfg.serial,
-        width=cfg.width,
-        height=cfg.height,
-        fps=cfg.fps,
-        intrinsics_override=cfg.intrinsics_override,
-    )
+    cam = make_camera(rig.camera)
     with cam:
         depth = cam.read_depth_m()
     valid = depth[depth > 0]
@@ -125,10 +110,8 @@ def _check_camera(rig: RigConfig) -> DeviceReport:
 
 
 def _check_gamepad(rig: RigConfig) -> DeviceReport:
-    from riso_control.drivers.gamepad import PygameGamepad
-
     assert rig.gamepad is not None
-    pad = PygameGamepad(rig.gamepad.index)
+    pad = make_input(rig.gamepad)
     with pad:
         snap = pad.read()
     if snap is None:

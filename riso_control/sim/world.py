@@ -1,9 +1,22 @@
-"""The embedded simulator: a kinematic Panda with the RISO gripper, a table, the objects and a bin.
+"""The embedded simulator: a Panda with the RISO gripper, a table, the objects and a bin.
 
 Fixed step (default 100 Hz), deterministic for a seed. It reports what the hardware would:
 joint state, gripper width and force, pad pressure and an external-wrench estimate from contact.
 Whether a grasp succeeds is decided by ``riso_control.physics`` from the alignment, contact
 area, preload, pressure and load, never by a probability.
+
+The arm is not a perfect position source. It tracks the commanded joint velocities (its
+*reference*), but in contact the hand sits where the arm's Cartesian stiffness and the contact's
+stiffness balance: pressing the reference below a surface produces a contact force, not a
+penetration, and the force is limited (the reference winds no further than the force limit
+allows, where the real arm would stop with a reflex). ``state()`` reports the actual hand
+pose and the external wrench of that contact; ``q_rad`` is the reference. The compliance is
+modelled along z only: horizontally the hand follows its reference.
+
+The pads' membrane changes its contact as it deflates (``riso_control.physics``): its face draws
+back (unloading a hand that holds still), it conforms over time at a rate set by its compliance,
+what it has not yet locked lets go when the preload drops, and a locked seal that slides
+horizontally beyond the foam's shear peels.
 """
 
 from __future__ import annotations
@@ -18,49 +31,16 @@ import numpy.typing as npt
 
 from riso_control import kinematics, physics
 from riso_control.catalog import ObjectSpec
-from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEvent
+from riso_control.records import ObjectStatus, ObjectView, RobotCommand, RobotState, WorldEvent
+from riso_control.scene import Placement, SceneGeometry
 
 log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
-
-Status = Literal["table", "held", "in_bin", "dropped", "cleared"]
-
-
-@dataclass(frozen=True)
-class Box2:
-    """An axis-aligned rectangle in the table plane, base frame [m]."""
-
-    x_min: float
-    x_max: float
-    y_min: float
-    y_max: float
-
-    def contains(self, x: float, y: float) -> bool:
-        return self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
-
-    @property
-    def centre(self) -> tuple[float, float]:
-        return (0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max))
-
-
-@dataclass(frozen=True)
-class SceneGeometry:
-    """The study table and bin. The Panda's base stands at the origin on the table top (z = 0)."""
-
-    table: Box2 = Box2(0.20, 0.80, -0.40, 0.40)
-    #: Where objects are laid out (inside the table, within reach, away from the base).
-    placement: Box2 = Box2(0.34, 0.70, -0.32, 0.32)
-    bin: Box2 = Box2(0.30, 0.54, -0.60, -0.42)
-    bin_height_m: float = 0.10
-    table_z_m: float = 0.0
-
-
-@dataclass(frozen=True)
-class Placement:
-    name: str
-    x_m: float
-    y_m: float
-    yaw_rad: float
+_DQ_MIN_RADPS = -kinematics.DQ_MAX_RADPS
+# A pad that touches nothing; its offset is never read, so every such entry can share it.
+_NO_OFFSET = np.zeros(2)
+_NO_OFFSET.flags.writeable = False
+_NO_PAD_TOUCH: tuple[int, float, FloatArray] = (-1, 0.0, _NO_OFFSET)
 
 
 @dataclass(frozen=True)
@@ -76,6 +56,21 @@ class SimConfig:
     #: How much less a pad's membrane conforms when it was already stiffened by vacuum before
     #: it touched the object: the reason operators preload first and switch after.
     pre_vacuum_seal_factor: float = 0.4
+    #: The arm's translational stiffness about its reference [N/m]: 3000 N/m is the Cartesian
+    #: impedance libfranka's examples set (``setDefaultBehavior``, examples_common.cpp).
+    arm_stiffness_npm: float = 3000.0
+    #: The largest contact force the arm exerts [N]: 20 N is the Cartesian force collision
+    #: threshold libfranka's examples set; the real arm would stop with a reflex there, the
+    #: simulated one saturates (its reference winds no further).
+    arm_force_limit_n: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0.0):
+            raise ValueError(f"dt_s must be > 0, got {self.dt_s}")
+        if not (math.isfinite(self.arm_stiffness_npm) and self.arm_stiffness_npm > 0.0):
+            raise ValueError(f"arm_stiffness_npm must be > 0, got {self.arm_stiffness_npm}")
+        if not (math.isfinite(self.arm_force_limit_n) and self.arm_force_limit_n > 0.0):
+            raise ValueError(f"arm_force_limit_n must be > 0, got {self.arm_force_limit_n}")
 
 
 @dataclass
@@ -85,7 +80,7 @@ class _Obj:
     y: float
     z: float  # bottom of the object
     yaw: float
-    status: Status = "table"
+    status: ObjectStatus = "table"
     remaining: int = 1
     pile_radius_m: float = 0.0
     # While held: which grasp frame (0 rigid, 1.. pads) and the offset from it to the centre.
@@ -115,55 +110,21 @@ class _PadContact:
     sealed_m2: float = 0.0
     centroid_offset_m: float = 0.0
     touched_under_vacuum: bool = False
+    #: Share [0, 1] of the reachable flat area the membrane is on (``physics.engagement_step``).
+    engagement: float = 0.0
+    #: Where (pad minus object centre, xy [m]) the locked part of the seal sits: sliding further
+    #: than the foam's shear tolerance from here peels it.
+    anchor_xy: tuple[float, float] = (math.nan, math.nan)
     # The overlap only changes when the pad slides: keep it until it has moved 0.2 mm.
     geometry_at: tuple[float, float] = (math.inf, math.inf)
     overlap_m2: float = 0.0
     overlap_centroid_m: float = 0.0
 
 
-def random_layout(
-    specs: tuple[ObjectSpec, ...],
-    seed: int,
-    scene: SceneGeometry = SceneGeometry(),
-    *,
-    clearance_m: float = 0.025,
-) -> list[Placement]:
-    """Place every object at random on the table without overlaps (seeded, reproducible).
-
-    Larger objects are placed first; when the table fills up before everything fits, the whole
-    layout is drawn again from the same generator, so a seed always gives the same layout.
-
-    Raises:
-        ValueError: when the objects do not fit after many tries.
-    """
-    area = scene.placement
-    for spec in specs:
-        r = spec.footprint_radius_m
-        if 2 * r > min(area.x_max - area.x_min, area.y_max - area.y_min):
-            raise ValueError(f"the table is too crowded: {spec.name!r} is wider than the area")
-    rng = np.random.default_rng(seed)
-    order = sorted(range(len(specs)), key=lambda i: -specs[i].footprint_radius_m)
-    for _ in range(200):
-        placed: dict[int, tuple[float, float, float, float]] = {}
-        for i in order:
-            r = specs[i].footprint_radius_m
-            for _ in range(300):
-                x = float(rng.uniform(area.x_min + r, area.x_max - r))
-                y = float(rng.uniform(area.y_min + r, area.y_max - r))
-                if all(
-                    math.hypot(x - px, y - py) >= r + pr + clearance_m
-                    for px, py, pr, _ in placed.values()
-                ):
-                    break
-            else:
-                break
-            yaw = float(rng.uniform(-math.pi / 2, math.pi / 2)) if specs[i].shape == "box" else 0.0
-            placed[i] = (x, y, r, yaw)
-        if len(placed) == len(specs):
-            return [
-                Placement(specs[i].name, *placed[i][:2], placed[i][3]) for i in range(len(specs))
-            ]
-    raise ValueError("could not place every object: the table is too crowded for this catalog")
+def _edge_allowance_m(shape: str) -> float:
+    """How far [m] a fingertip may land over an object's edge and still slide off it to the
+    side: a rounded shoulder (cylinders, rings) guides it more than a box's square edge (ours)."""
+    return 0.006 if shape in ("cylinder", "ring") else 0.002
 
 
 class Simulator:
@@ -188,10 +149,17 @@ class Simulator:
         self._cmd = RobotCommand(np.zeros(7), 0.0, 0.0, "hold")
         self._finger_mode: Literal["open", "close"] = "open"
         self._rigid_obj = -1
+        # Objects the closing fingers have met between them: the first finger to touch pushes
+        # such an object toward the other, so it stays caught however off-centre it was.
+        self._closing_on: set[int] = set()
         self._pads = [_PadContact() for _ in range(config.pads.count)]
         self._contact_force_n = 0.0
-        self._prev_grasp_z = np.zeros(1 + config.pads.count)
-        self._vz_prev = np.zeros(1 + config.pads.count)
+        # How far the actual hand sits above its reference in z [m] (the arm's compliance).
+        self._lift_m = 0.0
+        # Per grasp frame, plain floats (three numbers per step: cheaper than numpy's calls).
+        self._prev_grasp_z = [0.0] * (1 + config.pads.count)
+        self._vz_prev = [0.0] * (1 + config.pads.count)
+        self._accel_z = [0.0] * (1 + config.pads.count)
         self.objects: list[_Obj] = []
         for p in layout:
             if p.name not in by_name:
@@ -207,11 +175,15 @@ class Simulator:
         self._contacts_key: tuple[bytes, float] | None = None
         self._jac: FloatArray | None = None
         self._frames = np.zeros((8, 4, 4))
+        self._ref_tcp = np.eye(4)
+        self._ref_grasp_pos = np.zeros((1 + config.pads.count, 3))
         self._table_dirty = True
         self._pad_touch_cache: list[tuple[int, float, FloatArray]] = []
-        self._tip_depth = np.zeros(2)
-        self._update_kinematics()
+        self._tip_depth = [0.0, 0.0]
+        self._update_kinematics(track=False)
         self._query_contacts()
+        self._settle_contact()
+        self._track_vertical_motion()
 
     # --- what the hardware would report --------------------------------------------------------
     def state(self) -> RobotState:
@@ -251,7 +223,7 @@ class Simulator:
         control cycle.
         """
         if self._jac is None:
-            self._jac = kinematics.tcp_jacobian_from_frames(self._frames, self._tcp)
+            self._jac = kinematics.tcp_jacobian_from_frames(self._frames, self._ref_tcp)
         return self._jac
 
     def status_of(self, name: str) -> str | None:
@@ -261,7 +233,23 @@ class Simulator:
 
     @property
     def tcp(self) -> FloatArray:
+        """The actual TCP pose, shape (4, 4), base frame (the reference plus the compliance)."""
         return self._tcp
+
+    @property
+    def contact_force_n(self) -> float:
+        """The upward force [N] the table and objects exert on the hand (fingertips and pads)."""
+        return self._contact_force_n
+
+    def pad_seal_m2(self, k: int) -> float:
+        """The area [m²] pad ``k`` (0-based) has sealed on the object it touches (0 if none)."""
+        contact = self._pads[k]
+        return contact.sealed_m2 if contact.obj >= 0 else 0.0
+
+    @property
+    def compliance_lift_m(self) -> float:
+        """How far [m] the actual hand sits above the arm's reference, from contact."""
+        return self._lift_m
 
     @property
     def grasp_positions(self) -> FloatArray:
@@ -270,7 +258,8 @@ class Simulator:
     # --- stepping ------------------------------------------------------------------------------
     def apply(self, cmd: RobotCommand) -> None:
         """Take the command for the next step(s). A non-finite command is refused whole."""
-        if cmd.dq_radps.shape != (7,) or not np.all(np.isfinite(cmd.dq_radps)):
+        # (math.isfinite over the seven floats: a third of np.isfinite(...).all()'s cost.)
+        if cmd.dq_radps.shape != (7,) or not all(map(math.isfinite, cmd.dq_radps.tolist())):
             raise ValueError("joint velocity command must be 7 finite numbers")
         if not (math.isfinite(cmd.grip_force_n) and math.isfinite(cmd.pressure_setpoint_psi)):
             raise ValueError("grip force and pressure setpoint must be finite")
@@ -289,60 +278,91 @@ class Simulator:
         cmd = self._cmd
         events: list[WorldEvent] = []
         # Arm: perfect velocity tracking within the joint limits.
-        dq = np.minimum(np.maximum(cmd.dq_radps, -kinematics.DQ_MAX_RADPS), kinematics.DQ_MAX_RADPS)
+        dq = np.minimum(np.maximum(cmd.dq_radps, _DQ_MIN_RADPS), kinematics.DQ_MAX_RADPS)
         q_next = np.minimum(
             np.maximum(self.q + dq * dt, kinematics.Q_MIN_RAD), kinematics.Q_MAX_RAD
         )
         self.dq = (q_next - self.q) / dt
         self.q = q_next
         self.t_s += dt
-        self._update_kinematics()
         # Pads: first-order pressure response to the regulator.
         self.pressure_psi = physics.pressure_step(
             self.pressure_psi, cmd.pressure_setpoint_psi, dt, cfg.pad
         )
-        self.grip_force_n = min(max(cmd.grip_force_n, 0.0), cfg.hand.max_force_n)
+        self._update_kinematics(track=False)
         self._query_contacts()
+        self._settle_contact()
+        self._track_vertical_motion()
+        self.grip_force_n = min(max(cmd.grip_force_n, 0.0), cfg.hand.max_force_n)
         self._step_fingers(cmd, dt, events)
-        self._step_pads(events)
+        self._step_pads(events, dt)
         self._step_held(events)
         self._step_falling(dt, events)
         if events or self._table_dirty:
             self._table_dirty = True
             self._query_contacts()
-        self._contact_force_n = self._contact_force()
+            self._settle_contact()
         return events
 
     # --- internals -----------------------------------------------------------------------------
-    def _update_kinematics(self) -> None:
+    def _update_kinematics(self, *, track: bool = True) -> None:
         # Arm and fingers at rest (waiting, pressing a bumper): the frames have not moved.
         key = (self.q.tobytes(), self.width_m)
         if key != self._kin_key:
             self._kin_key = key
-            self._frames, self._tcp = kinematics.tcp_frames(self.q)
+            self._frames, self._ref_tcp = kinematics.tcp_frames(self.q)
             self._jac = None
-            self._grasp_pos = kinematics.grasp_frame_positions(
-                self._tcp, self.width_m, self.config.pads
+            self._ref_grasp_pos = kinematics.grasp_frame_positions(
+                self._ref_tcp, self.width_m, self.config.pads
             )
-        vz = (self._grasp_pos[:, 2] - self._prev_grasp_z) / self.config.dt_s
-        self._accel_z = (vz - self._vz_prev) / self.config.dt_s
+        self._place_hand()
+        if track:
+            self._track_vertical_motion()
+
+    def _place_hand(self) -> None:
+        """The actual hand: the reference pose raised by the compliance's lift."""
+        lift = self._lift_m
+        if lift == 0.0:
+            self._tcp = self._ref_tcp
+            self._grasp_pos = self._ref_grasp_pos
+            return
+        tcp = self._ref_tcp.copy()
+        tcp[2, 3] += lift
+        self._tcp = tcp
+        grasp = self._ref_grasp_pos.copy()
+        grasp[:, 2] += lift
+        self._grasp_pos = grasp
+
+    def _track_vertical_motion(self) -> None:
+        dt = self.config.dt_s
+        z = self._grasp_pos[:, 2].tolist()
+        vz = [(zk - prev) / dt for zk, prev in zip(z, self._prev_grasp_z, strict=True)]
+        self._accel_z = [(v - prev) / dt for v, prev in zip(vz, self._vz_prev, strict=True)]
         self._vz_prev = vz
-        self._prev_grasp_z = self._grasp_pos[:, 2].copy()
+        self._prev_grasp_z = z
 
     def _held_weight_n(self) -> float:
+        held = [o for o in self.objects if o.status == "held"]
+        if not held:
+            return 0.0
         return sum(
             (o.spec.item_mass_kg * o.held_items if o.spec.is_pile else o.spec.mass_kg)
             * physics.G_MPS2
-            for o in self.objects
-            if o.status == "held"
+            for o in held
         )
 
     def _finger_axis_angle(self) -> float:
         y = self._tcp[:3, 1]
         return math.atan2(y[1], y[0])
 
-    def _between_fingers(self, o: _Obj) -> bool:
-        """Is the object where closing fingers would take it: straddled and reached?"""
+    def _between_fingers(self, o: _Obj, *, caught: bool = False) -> bool:
+        """Is the object where closing fingers would take it: straddled and reached?
+
+        Args:
+            caught: the closing fingers already have it between them. A finger that touches it
+                first slides it over the table toward the other finger, so only its fit, not
+                its centring, still matters.
+        """
         if o.status != "table":
             return False
         tcp = self._tcp[:3, 3]
@@ -356,8 +376,9 @@ class Simulator:
         hand = self.config.hand
         # A fingertip landing on a rounded shoulder slides off it and pushes the object toward
         # the other finger (self-centring); a box's square edge allows much less of that.
-        centring = 0.006 if o.spec.shape in ("cylinder", "ring") else 0.002
-        fits = extent <= self.width_m and abs(along) <= 0.5 * (self.width_m - extent) + centring
+        centring = _edge_allowance_m(o.spec.shape)
+        centred = caught or abs(along) <= 0.5 * (self.width_m - extent) + centring
+        fits = extent <= self.width_m and centred
         overlap_across = abs(across) <= 0.5 * (across_extent + hand.finger_width_m) - 0.004
         # Fingertips must be below the top and above the table (a little height to squeeze).
         reached = o.z + 0.004 <= tcp[2] <= o.top_z - 0.005
@@ -368,6 +389,7 @@ class Simulator:
         if cmd.finger in ("open", "close"):
             self._finger_mode = cmd.finger
         if self._finger_mode == "open":
+            self._closing_on.clear()
             if self._rigid_obj >= 0:
                 self._release(self._rigid_obj, events, "opened")
             self.width_m = min(hand.max_width_m, self.width_m + hand.speed_mps * dt)
@@ -375,17 +397,38 @@ class Simulator:
         if self._rigid_obj >= 0 or self.width_m <= 0.0:
             return
         # Closing: find what the fingers will meet.
-        candidates = [i for i, o in enumerate(self.objects) if self._between_fingers(o)]
+        candidates = [
+            i
+            for i, o in enumerate(self.objects)
+            if self._between_fingers(o, caught=i in self._closing_on)
+        ]
+        self._closing_on = set(candidates)
         new_width = max(0.0, self.width_m - hand.speed_mps * dt)
         for i in candidates:
             o = self.objects[i]
             extent = o.spec.extent_along_m(self._finger_axis_angle(), o.yaw)
             if new_width <= extent:
                 new_width = extent
+                self._push_between_fingers(o, new_width, extent)
                 self._rigid_obj = i
                 self._grasp_rigid(i)
                 break
+            self._push_between_fingers(o, new_width, extent)
         self.width_m = new_width
+
+    def _push_between_fingers(self, o: _Obj, width_m: float, extent_m: float) -> None:
+        """A closing finger that reaches the object's side slides it over the table toward the
+        other finger: it stays within ``(width − extent) / 2`` of the centre line."""
+        tcp = self._tcp[:3, 3]
+        y_axis = self._tcp[:2, 1] / max(float(np.linalg.norm(self._tcp[:2, 1])), 1e-9)
+        along = float((o.x - tcp[0]) * y_axis[0] + (o.y - tcp[1]) * y_axis[1])
+        room = max(0.0, 0.5 * (width_m - extent_m))
+        if abs(along) <= room:
+            return
+        shift = along - math.copysign(room, along)
+        o.x -= float(shift * y_axis[0])
+        o.y -= float(shift * y_axis[1])
+        self._table_dirty = True
 
     def _grasp_rigid(self, i: int) -> None:
         o = self.objects[i]
@@ -406,18 +449,26 @@ class Simulator:
 
     def _refresh_table_arrays(self) -> None:
         """Cache the resting objects' footprints for the per-step contact queries:
-        (object index, x, y, top z, footprint radius), plain floats."""
-        self._table_list = [
-            (i, o.x, o.y, o.top_z, o.spec.footprint_radius_m)
-            for i, o in enumerate(self.objects)
-            if o.status == "table" and not o.falling
-        ]
+        (object index, x, y, top z, footprint radius), plain floats, tallest first.
+
+        The query stops at the first object whose top is below the hand. Among objects of equal
+        height the stable sort keeps index order, so the query still picks, of several equally
+        deep contacts, the object with the lowest index, as a scan in index order would.
+        """
+        self._table_list = sorted(
+            (
+                (i, o.x, o.y, o.top_z, o.spec.footprint_radius_m)
+                for i, o in enumerate(self.objects)
+                if o.status == "table" and not o.falling
+            ),
+            key=lambda entry: -entry[3],
+        )
         tops = [entry[3] for entry in self._table_list]
         self._max_top_z = max(tops, default=self.config.scene.table_z_m)
         self._table_dirty = False
 
     def _query_contacts(self) -> None:
-        """For each fingertip and pad: the object it presses on and how deep.
+        """For each fingertip and pad: the object it presses on and how deep, at the reference.
 
         Plain Python over a handful of floats: with 15 objects and 4 contact points this is
         cheaper than numpy's per-call overhead, and most objects are dismissed by height alone.
@@ -432,30 +483,47 @@ class Simulator:
         cfg = self.config
         n_pads = cfg.pads.count
         table_z = cfg.scene.table_z_m
-        gp = self._grasp_pos.tolist()
-        tcp = gp[0]
-        y_axis = self._tcp[:3, 1].tolist()
-        half = 0.5 * self.width_m + 0.5 * cfg.hand.finger_width_m
+        gp = self._ref_grasp_pos.tolist()
+        cx, cy, cz = gp[0]
+        y_axis = self._ref_tcp[:3, 1].tolist()
+        yx, yy, yz = y_axis
+        half_finger = 0.5 * cfg.hand.finger_width_m
+        half = 0.5 * self.width_m + half_finger
         tips = [
-            [tcp[i] + half * y_axis[i] for i in range(3)],
-            [tcp[i] - half * y_axis[i] for i in range(3)],
+            [cx + half * yx, cy + half * yy, cz + half * yz],
+            [cx - half * yx, cy - half * yy, cz - half * yz],
         ]
-        self._tip_depth = np.array([table_z - tips[0][2], table_z - tips[1][2]])
-        self._pad_touch_cache = [(-1, 0.0, np.zeros(2))] * n_pads
-        lowest = min(min(p[2] for p in gp), tips[0][2], tips[1][2])
+        self._tip_depth = [table_z - tips[0][2], table_z - tips[1][2]]
+        self._pad_touch_cache = [_NO_PAD_TOUCH] * n_pads
+        lowest = min(min([p[2] for p in gp]), tips[0][2], tips[1][2])
         if lowest > self._max_top_z:
             # The whole hand is above everything: nothing touches (most of the time).
             return
         reach = cfg.pad.active_radius_m
-        tip_depth = self._tip_depth.tolist()
+        tip_depth = list(self._tip_depth)
         best = [(-1, -1.0, 0.0, 0.0)] * n_pads
+        # Every contact point lies within hand_r of the TCP, along the hand's unit axes: the
+        # fingertips half a finger span out, the pads beside them and a little below. An object
+        # farther (in xy) than that plus its footprint and the longest reach cannot be touched
+        # by any of them (triangle inequality; the 1 mm margin dwarfs any rounding), so it is
+        # skipped unexamined.
+        pads_geo = cfg.pads
+        hand_r = max(half, pads_geo.below_tips_m + 0.5 * self.width_m + pads_geo.lateral_m)
+        hand_reach_m = hand_r + max(reach, half_finger) + 1e-3
         for i, ox, oy, top, r in self._table_list:
             if top < lowest:
+                break  # tallest first: every object from here on is below the hand
+            far_m = hand_reach_m + r
+            if (ox - cx) * (ox - cx) + (oy - cy) * (oy - cy) > far_m * far_m:
                 continue
             for t, tip in enumerate(tips):
                 dx, dy = tip[0] - ox, tip[1] - oy
-                if dx * dx + dy * dy <= r * r and top - tip[2] > tip_depth[t]:
-                    tip_depth[t] = top - tip[2]
+                # Reach of the fingertip's pad beyond its centre, along the finger axis.
+                r_tip = r + half_finger
+                if dx * dx + dy * dy <= r_tip * r_tip and top - tip[2] > tip_depth[t]:
+                    sign = 1.0 if t == 0 else -1.0
+                    if self._finger_over(i, tip, sign, y_axis):
+                        tip_depth[t] = top - tip[2]
             for k in range(n_pads):
                 pad = gp[1 + k]
                 depth = top - pad[2]
@@ -464,29 +532,162 @@ class Simulator:
                 dx, dy = pad[0] - ox, pad[1] - oy
                 if dx * dx + dy * dy <= (r + reach) ** 2:
                     best[k] = (i, depth, dx, dy)
-        self._tip_depth = np.array(tip_depth)
+        self._tip_depth = tip_depth
         for k, (i, depth, dx, dy) in enumerate(best):
             if i >= 0:
                 self._pad_touch_cache[k] = (i, depth, np.array([dx, dy]))
 
-    def _pad_touch(self, k: int) -> tuple[int, float, FloatArray]:
-        """The object pad k presses on: (index, compression [m], xy offset) or (-1, 0, ...)."""
-        return self._pad_touch_cache[k]
+    def _finger_over(self, i: int, tip: list[float], sign: float, y_axis: list[float]) -> bool:
+        """Does the fingertip (centre ``tip``, opening outward along ``sign``·y) stand on the
+        object's top? Three points across the fingertip's pad: its inner face (1 mm in), its
+        centre and its outer face (1 mm in). A finger beside an object, as closing fingers are,
+        is not on it; nor is one that lands within the edge allowance ``_between_fingers``
+        grants on an object that fits between the fingers (it slides off the rounded shoulder,
+        or the box's edge, pushing the object toward the other finger)."""
+        o = self.objects[i]
+        c, s_ = math.cos(o.yaw), math.sin(o.yaw)
+        half_w = 0.5 * self.config.hand.finger_width_m - 0.001
+        spec = o.spec
+        # Sliding off the edge needs room between the fingers for the object to move into.
+        fits = spec.extent_along_m(self._finger_axis_angle(), o.yaw) <= self.width_m
+        edge = _edge_allowance_m(spec.shape) if fits else 0.0
+        for shift in (-half_w, 0.0, half_w):
+            px = tip[0] + sign * shift * y_axis[0] - o.x
+            py = tip[1] + sign * shift * y_axis[1] - o.y
+            if spec.shape == "box":
+                lx, ly = c * px + s_ * py, -s_ * px + c * py
+                if abs(lx) <= 0.5 * spec.size_x_m - edge and abs(ly) <= 0.5 * spec.size_y_m - edge:
+                    return True
+                continue
+            r2 = px * px + py * py
+            outer = (o.pile_radius_m if spec.is_pile else 0.5 * spec.diameter_m) - edge
+            inner = 0.5 * spec.inner_diameter_m if spec.shape == "ring" else 0.0
+            if inner * inner <= r2 <= outer * outer:
+                return True
+        return False
 
-    def _step_pads(self, events: list[WorldEvent]) -> None:
+    def _pad_touch(self, k: int) -> tuple[int, float, FloatArray]:
+        """The object pad k presses on: (index, depth of its frame below the object's top [m]
+        at the actual pose, xy offset) or (-1, 0, ...)."""
+        i, depth, offset = self._pad_touch_cache[k]
+        if i < 0:
+            return self._pad_touch_cache[k]
+        depth -= self._lift_m
+        if depth < 0.0:
+            return (-1, 0.0, offset)
+        return (i, depth, offset)
+
+    # --- the compliant, force-limited contact ------------------------------------------------
+    def _contact_points(self) -> list[tuple[float, float, float]]:
+        """Every point pressing on something at the reference pose.
+
+        Returns:
+            (depth [m], stiffness of its first ``travel`` metres [N/m], travel [m]) per point;
+            beyond its travel a point meets the rigid stiffness (a pad's foam bottoms out).
+        """
+        cfg = self.config
+        stiff = cfg.rigid_contact_npm
+        points = [(d, stiff, math.inf) for d in self._tip_depth if d > 0.0]
+        table_z = cfg.scene.table_z_m
+        retract = physics.membrane_retraction_m(self.pressure_psi, cfg.pad)
+        foam = cfg.pad.thickness_m
+        for k, z in enumerate(self._ref_grasp_pos[1:, 2].tolist()):
+            depth = table_z - z
+            i, compression, _ = self._pad_touch_cache[k]
+            if i >= 0 and compression > depth:
+                depth = compression
+            # The membrane's face has drawn back toward the foam: it is compressed less.
+            depth -= retract
+            if depth > 0.0:
+                points.append((depth, cfg.pad.stiffness_npm, foam))
+        return points
+
+    def _force_at(
+        self, points: list[tuple[float, float, float]], lift_m: float
+    ) -> tuple[float, float]:
+        """Contact force [N] with the hand ``lift_m`` above its reference, and how fast [N/m] it
+        falls as the hand rises. Convex and decreasing in the lift."""
+        rigid = self.config.rigid_contact_npm
+        force = 0.0
+        slope = 0.0
+        for depth, k_soft, travel in points:
+            d = depth - lift_m
+            if d <= 0.0:
+                continue
+            if d <= travel:
+                force += k_soft * d
+                slope += k_soft
+            else:
+                force += k_soft * travel + rigid * (d - travel)
+                slope += rigid
+        return force, slope
+
+    def _equilibrium_lift(
+        self, points: list[tuple[float, float, float]], force_n: float | None
+    ) -> float:
+        """The lift at which the contact force equals the arm's spring (``force_n`` None) or a
+        given force. Newton's method from below: exact on each linear piece, and monotone
+        because both residuals are convex and decreasing."""
+        k_arm = self.config.arm_stiffness_npm
+        lift = 0.0
+        for _ in range(16):
+            force, slope = self._force_at(points, lift)
+            if force_n is None:
+                residual, rate = force - k_arm * lift, slope + k_arm
+            else:
+                residual, rate = force - force_n, slope
+            if residual <= 1e-9 or rate <= 0.0:
+                break
+            lift += residual / rate
+        return lift
+
+    def _settle_contact(self) -> None:
+        """Put the hand where the arm's stiffness balances the contact, within the force limit."""
+        cfg = self.config
+        points = self._contact_points()
+        lift = self._equilibrium_lift(points, None) if points else 0.0
+        force = cfg.arm_stiffness_npm * lift
+        if force > cfg.arm_force_limit_n:
+            # Saturated: the arm pushes no harder. Its reference is held back where the force
+            # limit leaves it (the real arm would stop with a reflex here).
+            at_limit = self._equilibrium_lift(points, cfg.arm_force_limit_n)
+            windup = cfg.arm_force_limit_n / cfg.arm_stiffness_npm
+            self._raise_reference(at_limit - windup)
+            points = self._contact_points()
+            lift = self._equilibrium_lift(points, None) if points else 0.0
+            # The linearised correction can leave micrometres of excess: the limit holds.
+            lift = min(lift, cfg.arm_force_limit_n / cfg.arm_stiffness_npm)
+            force = cfg.arm_stiffness_npm * lift
+        self._lift_m = lift
+        self._contact_force_n = force
+        self._place_hand()
+
+    def _raise_reference(self, dz_m: float) -> None:
+        """Move the arm's reference up by ``dz_m`` (damped least squares on the TCP Jacobian)."""
+        if dz_m <= 0.0:
+            return
+        jac = self._jacobian()
+        task = np.array([0.0, 0.0, dz_m, 0.0, 0.0, 0.0])
+        dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-8 * np.eye(6), task)
+        self.q = np.minimum(np.maximum(self.q + dq, kinematics.Q_MIN_RAD), kinematics.Q_MAX_RAD)
+        self._update_kinematics(track=False)
+        self._query_contacts()
+
+    def _step_pads(self, events: list[WorldEvent], dt_s: float) -> None:
         pad = self.config.pad
         held_by = {o.held_by for o in self.objects if o.status == "held"}
+        retract = physics.membrane_retraction_m(self.pressure_psi, pad)
         for k, contact in enumerate(self._pads):
             if 1 + k in held_by:
                 continue
-            i, compression, offset = self._pad_touch(k)
+            i, depth, offset = self._pad_touch(k)
             if i >= 0:
                 o = self.objects[i]
                 if contact.obj != i:
-                    contact.obj = i
-                    contact.sealed_m2 = 0.0
+                    self._pads[k] = contact = _PadContact(obj=i)
                     contact.touched_under_vacuum = self.pressure_psi < pad.grip_threshold_psi
-                preload = pad.stiffness_npm * min(compression, pad.thickness_m)
+                compression = min(max(depth - retract, 0.0), pad.thickness_m)
+                preload = pad.stiffness_npm * compression
                 ox, oy = float(offset[0]), float(offset[1])
                 gx, gy = contact.geometry_at
                 if math.hypot(ox - gx, oy - gy) > 2e-4:
@@ -495,25 +696,54 @@ class Simulator:
                         o.spec, offset, o.yaw, pad, pile_radius_m=pile_r
                     )
                     contact.geometry_at = (ox, oy)
-                sealed = physics.sealed_area_m2(contact.overlap_m2, preload, o.spec, pad)
+                target = physics.engagement_target(preload, pad)
                 if contact.touched_under_vacuum:
-                    sealed *= self.config.pre_vacuum_seal_factor
-                if sealed > contact.sealed_m2:
-                    contact.sealed_m2 = sealed
-                    # Distance from the object's centre of mass to the centre of the seal.
-                    contact.centroid_offset_m = contact.overlap_centroid_m
+                    # A stiffened membrane conforms no further than this share; what it already
+                    # holds it keeps while the preload supports it.
+                    cap = target * self.config.pre_vacuum_seal_factor
+                    target = min(target, contact.engagement) if contact.engagement > cap else cap
+                engagement = physics.engagement_step(
+                    contact.engagement, target, self.pressure_psi, dt_s, pad
+                )
+                engagement = self._slide_seal(contact, engagement, ox, oy)
+                contact.engagement = engagement
+                contact.sealed_m2 = contact.overlap_m2 * o.spec.top_flat_fraction * engagement
+                # Distance from the object's centre of mass to the centre of the seal.
+                contact.centroid_offset_m = contact.overlap_centroid_m
                 continue
             if contact.obj >= 0:
                 # The pad has left the object's top face: does it take the object along?
                 self._pad_lift(k, contact, events)
                 self._pads[k] = _PadContact()
 
+    def _slide_seal(self, contact: _PadContact, engagement: float, ox: float, oy: float) -> float:
+        """Peel what a locked seal loses as the pad slides over the object (xy offsets [m]).
+
+        The foam takes ``seal_slip_tolerance_m`` of slide in elastic shear; beyond it the seal's
+        edge peels and its anchor follows the pad. An unlocked membrane just re-conforms.
+        """
+        pad = self.config.pad
+        ax, ay = contact.anchor_xy
+        if math.isnan(ax) or physics.lock_share(self.pressure_psi, pad) <= 0.0:
+            contact.anchor_xy = (ox, oy)
+            return engagement
+        slide = math.hypot(ox - ax, oy - ay)
+        excess = slide - pad.seal_slip_tolerance_m
+        if excess <= 0.0:
+            return engagement
+        follow = excess / slide
+        contact.anchor_xy = (ax + (ox - ax) * follow, ay + (oy - ay) * follow)
+        # What peeled can only come back as a stiffened membrane conforms: no better than a
+        # pad that touched under vacuum.
+        contact.touched_under_vacuum = True
+        return physics.slip_peel(engagement, excess, self.pressure_psi, pad)
+
     def _pad_lift(self, k: int, contact: _PadContact, events: list[WorldEvent]) -> None:
         o = self.objects[contact.obj]
         pad = self.config.pad
         if self.pressure_psi >= pad.grip_threshold_psi or contact.sealed_m2 <= 0.0:
             return
-        accel = float(self._accel_z[1 + k])
+        accel = self._accel_z[1 + k]
         if o.spec.is_pile:
             items = physics.pile_items_lifted(
                 o.spec, o.remaining, o.pile_radius_m, contact.sealed_m2, self.pressure_psi, pad
@@ -545,19 +775,20 @@ class Simulator:
     def _step_held(self, events: list[WorldEvent]) -> None:
         if self._rigid_obj >= 0:
             self._lift_check_rigid(events)
-        for i, o in enumerate(self.objects):
-            if o.status == "held":
-                pos = self._grasp_pos[o.held_by] + o.offset
-                o.x, o.y, o.z = float(pos[0]), float(pos[1]), float(pos[2])
-                accel = float(self._accel_z[o.held_by])
-                if o.held_by == 0:
-                    friction = physics.SURFACE_FRICTION[o.spec.surface]
-                    if not physics.rigid_grasp_holds(
-                        self.grip_force_n, o.spec.mass_kg, friction, accel
-                    ):
-                        self._release(i, events, "slipped")
-                else:
-                    self._check_pad_hold(i, o, accel, events)
+        # Each pass changes only its own object's status: the list can be taken up front (a
+        # comprehension is cheaper than testing 15 objects in the loop).
+        for i, o in [(i, o) for i, o in enumerate(self.objects) if o.status == "held"]:
+            pos = self._grasp_pos[o.held_by] + o.offset
+            o.x, o.y, o.z = float(pos[0]), float(pos[1]), float(pos[2])
+            accel = self._accel_z[o.held_by]
+            if o.held_by == 0:
+                friction = physics.SURFACE_FRICTION[o.spec.surface]
+                if not physics.rigid_grasp_holds(
+                    self.grip_force_n, o.spec.mass_kg, friction, accel
+                ):
+                    self._release(i, events, "slipped")
+            else:
+                self._check_pad_hold(i, o, accel, events)
 
     def _check_pad_hold(self, i: int, o: _Obj, accel: float, events: list[WorldEvent]) -> None:
         pad = self.config.pad
@@ -592,9 +823,7 @@ class Simulator:
 
     def _step_falling(self, dt: float, events: list[WorldEvent]) -> None:
         scene = self.config.scene
-        for o in self.objects:
-            if not o.falling:
-                continue
+        for o in [o for o in self.objects if o.falling]:
             in_bin = scene.bin.contains(o.x, o.y)
             floor = scene.table_z_m
             o.vz -= physics.G_MPS2 * dt
@@ -614,21 +843,3 @@ class Simulator:
                     o.held_items = 0
                     o.x, o.y = o.heap_x, o.heap_y
                 events.append(WorldEvent(self.t_s, "landed", o.spec.name, "", items, where))
-
-    def _contact_force(self) -> float:
-        """Upward force [N] the table and objects exert on the fingertips and pads."""
-        cfg = self.config
-        stiff = cfg.rigid_contact_npm
-        total = sum(stiff * d for d in self._tip_depth.tolist() if d > 0.0)
-        table_z = cfg.scene.table_z_m
-        foam_max = cfg.pad.thickness_m
-        pad_z = self._grasp_pos[1:, 2].tolist()
-        for k, z in enumerate(pad_z):
-            depth = table_z - z
-            i, compression, _ = self._pad_touch_cache[k]
-            if i >= 0 and compression > depth:
-                depth = compression
-            if depth > 0.0:
-                total += cfg.pad.stiffness_npm * min(depth, foam_max)
-                total += stiff * max(0.0, depth - foam_max)
-        return total

@@ -8,16 +8,18 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from server.context import ServerContext
-from server.db import writing_engine
+from server.db.engine import writing_engine
 from server.security import tokens_equal
 
 _bearer = HTTPBearer(auto_error=False, description="the admin token")
 
 
-def get_context(request: Request) -> ServerContext:
-    ctx: ServerContext = request.app.state.ctx
+def get_context(connection: HTTPConnection) -> ServerContext:
+    """The process's context, for a request or a WebSocket alike (both are an HTTPConnection)."""
+    ctx: ServerContext = connection.app.state.ctx
     return ctx
 
 
@@ -29,7 +31,7 @@ _WRITES = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
 def get_session(ctx: Ctx, request: Request) -> Iterator[Session]:
     # Requests that change things read first and then write: on SQLite their transactions
-    # take the write lock when they begin (server.db.writing_engine).
+    # take the write lock when they begin (server.db.engine.writing_engine).
     bind = writing_engine(ctx.engine) if request.method in _WRITES else ctx.engine
     with ctx.sessions(bind=bind) as session:
         yield session

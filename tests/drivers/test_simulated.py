@@ -16,7 +16,10 @@ from riso_control.drivers.base import (
     PressureRegulator,
     import_sdk,
 )
-from riso_control.drivers.simulated import (
+from riso_control.input_mapping import GamepadSnapshot
+from riso_control.scene import random_layout
+from riso_control.sim import Simulator
+from tests.fakes.simulated_devices import (
     ScriptedInput,
     SimulatedArm,
     SimulatedDetector,
@@ -24,8 +27,6 @@ from riso_control.drivers.simulated import (
     SimulatedPressureRegulator,
     SimulatedRig,
 )
-from riso_control.input_mapping import GamepadSnapshot
-from riso_control.sim import Simulator, random_layout
 
 SPECS = load_catalog()
 
@@ -107,7 +108,7 @@ def test_importing_every_driver_module_imports_no_vendor_sdk() -> None:
         "import riso_control.drivers.check, riso_control.drivers.franka, "
         "riso_control.drivers.pressure_serial, riso_control.drivers.realsense, "
         "riso_control.drivers.gamepad, riso_control.drivers.detection, "
-        "riso_control.drivers.simulated, riso_control.drivers.firmware_emulator\n"
+        "riso_control.drivers.factory, riso_control.drivers.firmware_emulator\n"
         "sdks = {'franky', 'serial', 'pyrealsense2', 'cv2', 'pygame', 'panda_py', 'server'}\n"
         "print(sorted(sdks & set(sys.modules)))\n"
     )

@@ -14,7 +14,8 @@ import numpy.typing as npt
 from riso_control import kinematics
 from riso_control.catalog import ObjectSpec
 from riso_control.records import FingerAction, RobotCommand
-from riso_control.sim import Placement, Simulator, WorldEvent
+from riso_control.scene import Placement
+from riso_control.sim import Simulator, WorldEvent
 
 FloatArray = npt.NDArray[np.float64]
 GRASP_INDEX = {"rigid": 0, "soft_1": 1, "soft_2": 2}

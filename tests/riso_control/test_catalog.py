@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from riso_control.catalog import CatalogError, load_catalog, parse_catalog
-from riso_control.sim import Box2, SceneGeometry, random_layout
+from riso_control.scene import Box2, SceneGeometry, random_layout
 
 STUDY_OBJECTS = {
     "Chocolate Syrup", "Lego Tower", "Glue Bottle", "Beans", "Dice", "Fidget Spinner",

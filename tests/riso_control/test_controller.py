@@ -22,7 +22,8 @@ from riso_control.input_mapping import (
     OperatorCommand,
 )
 from riso_control.records import RobotCommand
-from riso_control.sim import Simulator, random_layout
+from riso_control.scene import random_layout
+from riso_control.sim import Simulator
 
 FloatArray = npt.NDArray[np.float64]
 SPECS = load_catalog()
@@ -91,16 +92,23 @@ def test_shared_mode_assistance_is_the_beliefs_pull_toward_the_targets() -> None
     assert np.linalg.norm(rec.a_r) > 0.0
 
 
-@pytest.mark.parametrize("mode", ["human", "shared"])
+@pytest.mark.parametrize("mode", ["human", "conservative", "shared"])
 def test_idle_input_gives_zero_joint_velocities(mode: str) -> None:
-    sim, ctl = _setup(mode)
+    """Stale input stops every mode; a released stick stops Human and the conservative Shared
+    (the paper's Shared keeps assisting on a released stick: see test_shared_mode.py)."""
+    if mode == "conservative":
+        sim = Simulator(SPECS, LAYOUT)
+        ctl = Controller(ControllerConfig.conservative())
+        ctl.set_objects(sim.object_views())
+    else:
+        sim, ctl = _setup(mode)
     _run(sim, ctl, OperatorCommand(np.array([0.1, 0.05, -0.1]), True), 30)
     q_before = sim.q.copy()
     mapping = InputMapping()
-    for idle in (
-        OperatorCommand.idle(),
-        mapping.map(_snapshot((0.05, -0.1, 0.0, 0.08)), None, 0.01),
-    ):
+    idles = [OperatorCommand.idle()]
+    if mode != "shared":
+        idles.append(mapping.map(_snapshot((0.05, -0.1, 0.0, 0.08)), None, 0.01))
+    for idle in idles:
         assert not idle.active  # sticks inside the deadband
         for _ in range(50):
             robot_cmd, rec = ctl.tick(sim.state(), idle)
@@ -247,3 +255,22 @@ def test_objects_leaving_the_table_leave_the_hypotheses() -> None:
     assert "Washer" not in ctl.object_names and len(ctl.object_names) == 14
     assert ctl.belief.shape == (14, 3)
     assert ctl.belief.sum() == pytest.approx(1.0)
+
+
+def test_the_empty_record_has_the_shape_and_types_of_a_real_tick() -> None:
+    sim, ctl = _setup("shared")
+    _command, real = ctl.tick(sim.state(), OperatorCommand(np.zeros(3), False))
+    empty = TickRecord.empty()
+    for f in dataclasses.fields(TickRecord):
+        mine, theirs = getattr(empty, f.name), getattr(real, f.name)
+        assert type(mine) is type(theirs) or isinstance(theirs, np.bool_), f.name
+        if f.name not in ("belief", "objects"):
+            assert np.shape(mine) == np.shape(theirs), f.name
+    # No objects: a belief with no rows but the grasp frames' columns, and nothing inferred.
+    assert empty.belief.shape == (0, len(real.grasps)) and empty.inferred() is None
+    assert empty.top_hypotheses() == [] and empty.mode == "human" and empty.alpha == 1.0
+    # At rest at home with the hand open: the grasp frames sit where the kinematics puts them.
+    np.testing.assert_allclose(empty.ee_m, empty.grasp_pos_m[0])
+    assert empty.gripper_width_m == pytest.approx(0.08)
+    # Every call is a new record: changing one's arrays cannot change another's.
+    assert TickRecord.empty().q_rad is not empty.q_rad

@@ -203,3 +203,33 @@ def test_pads_move_apart_as_the_fingers_open(q: FloatArray, width: float, more: 
     gap_wide = np.linalg.norm(wide[1] - wide[2])
     assert gap_wide == pytest.approx(gap_narrow + more, abs=1e-12)
     assert gap_narrow == pytest.approx(width + 2 * kin.PadGeometry().lateral_m, abs=1e-12)
+
+
+@FAST
+@given(near_home(), hnp.arrays(np.float64, (6,), elements=st.floats(-0.3, 0.3)))
+def test_ik_solve_is_numpy_solve_bit_for_bit(q: FloatArray, rhs: FloatArray) -> None:
+    """The IK's direct call into LAPACK gives exactly np.linalg.solve's numbers, so that the
+    pinned study does not depend on which of the two a numpy version lets it use."""
+    _, jac = kin.tcp_jacobian(q)
+    jjt = jac @ jac.T + 1e-4 * np.eye(6)
+    assert np.array_equal(kin._solve(jjt, rhs), np.linalg.solve(jjt, rhs))
+
+
+@FAST
+@given(joint_configs(), st.floats(0.0, 0.08))
+def test_grasp_frames_match_their_vector_formula_exactly(q: FloatArray, width: float) -> None:
+    """The plain-float grasp frames are the vectorised formula's numbers, bit for bit."""
+    tcp = kin.tcp_pose(q)
+    pads = kin.PadGeometry()
+    lateral = (0.5 * width + pads.lateral_m) * tcp[:3, 1]
+    below = tcp[:3, 3] + pads.below_tips_m * tcp[:3, 2]
+    expected = np.stack([tcp[:3, 3], below + lateral, below - lateral])
+    assert np.array_equal(kin.grasp_frame_positions(tcp, width, pads), expected)
+
+
+def test_ik_solve_still_raises_on_a_singular_system() -> None:
+    """Zero damping at a singular Jacobian: the fast path must not turn the error into NaNs."""
+    singular = np.zeros((6, 6))
+    singular[0, 0] = 1.0
+    with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):
+        kin._solve(singular, np.ones(6))

@@ -304,7 +304,18 @@ def test_fingers_pinch_and_lift_a_50_mm_cylinder() -> None:
 
 def test_fingers_cannot_pinch_a_90_mm_cylinder() -> None:
     spec = _cylinder(0.090)
-    sim, drive = _finger_pick(spec, 40.0)
+    sim, drive = single_object_sim(spec, 0.5, 0.0)
+    drive.move("rigid", (0.5, 0.0, 0.15))
+    # Wider than the open fingers: they land on its top, and the arm presses no further.
+    with pytest.raises(AssertionError, match="could not bring"):
+        drive.move("rigid", (0.5, 0.0, 0.06), speed_mps=0.05, max_s=3.0)
+    assert sim.tcp[2, 3] == pytest.approx(spec.height_m, abs=0.004)
+    assert 0.0 < sim.contact_force_n <= sim.config.arm_force_limit_n + 1e-9
+    drive.grip_force_n = 40.0
+    drive.finger = "close"
+    drive.wait(0.6)
+    drive.finger = "hold"
+    drive.move("rigid", (0.5, 0.0, 0.20), speed_mps=0.05)
     assert drive.lifted(spec.name) == []
     assert not sim.state().grasped
     status, centre = object_state(sim, spec.name)

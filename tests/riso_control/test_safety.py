@@ -13,7 +13,8 @@ from riso_control.catalog import by_name, load_catalog
 from riso_control.controller import Controller, ControllerConfig
 from riso_control.input_mapping import OperatorCommand
 from riso_control.safety import SafetyEnvelope
-from riso_control.sim import Placement, Simulator, random_layout
+from riso_control.scene import Placement, random_layout
+from riso_control.sim import Simulator
 
 FloatArray = npt.NDArray[np.float64]
 ENV = SafetyEnvelope()
@@ -100,11 +101,12 @@ def test_frame_outside_the_box_may_come_back_but_not_go_further() -> None:
 
 def test_force_guard_stops_pushing_down_but_lets_the_arm_rise() -> None:
     frames = np.array([[0.5, 0.0, 0.1]])
-    down, flags = ENV.limit_velocity(np.array([0.05, 0.0, -0.1]), frames, 12.0, DT)
+    limit = ENV.max_down_force_n
+    down, flags = ENV.limit_velocity(np.array([0.05, 0.0, -0.1]), frames, limit, DT)
     assert down[2] == 0.0 and down[0] == pytest.approx(0.05) and flags.force_guard
     up, flags = ENV.limit_velocity(np.array([0.0, 0.0, 0.1]), frames, 50.0, DT)
     assert up[2] == pytest.approx(0.1) and not flags.force_guard
-    below, _ = ENV.limit_velocity(np.array([0.0, 0.0, -0.1]), frames, 11.9, DT)
+    below, _ = ENV.limit_velocity(np.array([0.0, 0.0, -0.1]), frames, limit - 0.1, DT)
     assert below[2] == pytest.approx(-0.1)
 
 
@@ -165,7 +167,7 @@ def test_pressing_down_on_an_object_stops_at_the_force_limit() -> None:
         sim.apply(cmd)
         sim.step()
         forces.append(float(sim.state().wrench_ext[2]))
-    # soft_1 came down on the block's top (25 mm) and the arm stopped pushing at ~12 N.
+    # soft_1 came down on the block's top (25 mm) and the arm stopped pushing at the guard.
     assert sim.grasp_positions[1, 2] < block.height_m
     assert max(forces) >= ENV.max_down_force_n
     assert max(forces) <= ENV.max_down_force_n + 6.0

@@ -18,8 +18,8 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.db import make_engine, make_session_factory, upgrade_to_head
-from server.models import Study
+from server.db.engine import make_engine, make_session_factory, upgrade_to_head
+from server.db.models import Study
 from tests.server.helpers import add_study_tree
 
 POSTGRES_URL = os.environ.get(
@@ -56,9 +56,14 @@ class PostgresSchemas:
             connection.exec_driver_sql(f'DROP SCHEMA IF EXISTS "{name}" CASCADE')
 
 
-@pytest.fixture(scope="session", params=["sqlite", "postgresql"])
+@pytest.fixture(
+    scope="session", params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
+)
 def backend(request: pytest.FixtureRequest) -> str:
-    """The database kind under test; PostgreSQL tests skip if the server is down."""
+    """The database kind under test; PostgreSQL tests skip if the server is down.
+
+    The PostgreSQL case carries the ``postgres`` marker (``pytest -m postgres`` selects it).
+    """
     name: str = request.param
     if name == "postgresql":
         reason = _postgres_unreachable_reason()

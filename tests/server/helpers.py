@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import secrets
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session
 
-from server.models import Participant, Run, Study, Trial
-from server.sample_writer import SampleRow
+from riso_control.controller import TickRecord
+from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
+from server.db.models import Participant, Run, Study, Trial
+from server.db.sample_writer import SampleRow
 
 PROTOCOL_SPEC = {
     "conditions": ["human", "shared"],
@@ -66,28 +69,45 @@ def add_trial(session: Session, run: Run, index: int, **overrides: object) -> Tr
     return trial
 
 
+_RECORD_FIELDS = frozenset(f.name for f in fields(TickRecord))
+
+
 def sample_row(run_id: int, tick: int, **overrides: object) -> SampleRow:
-    """A plausible sample; distinct values per tick so that order and values can be checked."""
-    values: dict[str, object] = {
-        "run_id": run_id,
-        "tick": tick,
-        "t_s": tick * 0.01,
-        "ee_m": [0.3 + tick * 1e-4, -0.1, 0.2 + tick / 3.0],
+    """A plausible sample written from a tick record, as the recorder writes one; distinct values
+    per tick so that order and values can be checked.
+
+    ``overrides`` replace fields of the record (``force_n=-1.0``) or of the row's context
+    (``trial_index``, ``loop_dt_s``, ``t_s``, ``snapshot``, ``started_unix_s``).
+    """
+    record_values: dict[str, Any] = {
+        "ee_m": np.array([0.3 + tick * 1e-4, -0.1, 0.2 + tick / 3.0]),
         "force_n": 1.5 + tick,
         "pressure_psi": 2.25,
+        # Distinct per tick, finer than the export's 0.01 psi (so the rounding shows), and never
+        # a tie at 0.005 psi (where numpy's and Python's rounding differ).
+        "pressure_setpoint_psi": -4.0 - tick / 77.0,
         "gripper_width_m": 0.04,
         "alpha": 0.5,
         "input_active": tick % 2 == 0,
         "over_table": tick % 3 != 0,
+        "q_rad": np.linspace(-1.0, 1.0, 7) + tick,
+        "a_h": np.array([0.1, 0.0, -0.1]),
+        "a_r": np.array([0.0, 0.2, 0.0]),
+        "a": np.array([0.05, 0.1, -0.05]),
+        "belief": np.full((2, 3), 1.0 / 6.0),
+    }
+    context: dict[str, Any] = {
+        "t_s": tick * 0.01,
         "loop_dt_s": 0.01,
         "trial_index": None if tick % 5 == 4 else tick // 100,
-        "q_rad": np.linspace(-1.0, 1.0, 7) + tick,
-        "a_h": [0.1, 0.0, -0.1],
-        "a_r": [0.0, 0.2, 0.0],
-        "a": [0.05, 0.1, -0.05],
-        "belief": np.full((2, 3), 1.0 / 6.0),
-        "axes": [0.0, 0.5, -0.5, 1.0],
-        "buttons": np.zeros(17),
+        "snapshot": GamepadSnapshot((0.0, 0.5, -0.5, 1.0), (0.0,) * N_BUTTONS),
     }
-    values.update(overrides)
-    return SampleRow.from_arrays(**values)  # type: ignore[arg-type]
+    for name, value in overrides.items():
+        if name in _RECORD_FIELDS:
+            record_values[name] = value
+        elif name in context or name == "started_unix_s":
+            context[name] = value
+        else:
+            raise TypeError(f"sample_row() has no field {name!r}")
+    record = replace(TickRecord.empty(), **record_values)
+    return SampleRow.from_tick(record, run_id=run_id, tick=tick, **context)

@@ -8,6 +8,7 @@ samples; plus auth on every route and bad input that must never be a 500.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 from collections.abc import Iterator
@@ -22,6 +23,8 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from studies.metrics import run_metrics
+from studies.protocol import load_protocol
+from studies.runner import participant_skill, simulate_run
 from tests.server.api_fixtures import AUTH, server_context
 
 pytestmark = pytest.mark.timeout(240)
@@ -188,12 +191,43 @@ def test_a_simulated_run_is_finished_with_metrics_and_trials(flow: Flow) -> None
         assert m == simulated["metrics"]
         trials = run["trials"]
         assert len(trials) >= 1
-        assert {t["object"] for t in trials} <= names
+        assert {t["object"] for t in trials} - {""} <= names
         assert all(t["auto_success"] is not None for t in trials)
-        assert all(t["success"] == t["auto_success"] for t in trials)
+        assert [t["id"] for t in trials] == [t["id"] for t in simulated["trials"]]
+        # Uncoded, a trial's outcome is the automatic one. The simulate response is checked, as
+        # the stored trials may already carry the coding of the experimenter's test (the module's
+        # tests share the flow, in any order); the uncoded ones among them are checked too.
+        assert all(t["success"] == t["auto_success"] for t in simulated["trials"])
+        uncoded = [t for t in trials if t["coded_success"] is None]
+        assert all(t["success"] == t["auto_success"] for t in uncoded)
         # The stored success is the share of the run's objects delivered.
         delivered = {t["object"] for t in trials if t["auto_success"]}
         assert m["success"] == pytest.approx(len(delivered) / run["n_objects"])
+
+
+def test_a_dashboard_run_is_the_run_riso_simulate_study_gives(flow: Flow) -> None:
+    """One simulated-run loop: the server's run equals studies.runner.simulate_run for the same
+    skill (the study's id and the participant's position) and seed."""
+    simulated = flow.runs[0]
+    created = flow.created[0]
+    run = flow.client.get(f"/api/runs/{simulated['id']}", headers=AUTH).json()
+    expected = simulate_run(
+        load_protocol(flow.study["protocol"]),
+        run["condition"],
+        participant_skill(flow.study["id"], flow.participants[0]["position"]),
+        created["seed"],
+    )
+    # A trial in which no object was lifted is kept on record with an empty object (an attempt
+    # that reached nothing); the study runner's trial list holds the objects' trials only.
+    assert [(t["object"], t["auto_success"]) for t in run["trials"] if t["object"]] == [
+        (t.object, t.success) for t in expected.trials
+    ]
+    m = run["metrics"]
+    assert m["success"] == pytest.approx(expected.success)
+    # Samples are stored as float32 and the server records one more (input-free) tick that
+    # reports a trial given up at the end: the metrics agree closely, not to the last bit.
+    for name in ("grasp_time_s", "grasp_distance_m", "input_time_s"):
+        assert m[name] == pytest.approx(getattr(expected, name), rel=1e-3), name
 
 
 def test_results_validate_against_the_schema(flow: Flow) -> None:
@@ -272,10 +306,12 @@ def test_metrics_recomputed_from_exported_samples_match_the_stored_ones(flow: Fl
             n_success=len(delivered),
         )
         stored = run["metrics"]
+        # The export rounds to the sensors' resolution (10 µm, 0.1 ms: server/db/export.py
+        # SAMPLE_DIGITS), so the metrics agree to what that rounding allows, not bit for bit.
         assert recomputed.success == pytest.approx(stored["success"])
-        assert recomputed.grasp_time_s == pytest.approx(stored["grasp_time_s"], rel=1e-6)
-        assert recomputed.grasp_distance_m == pytest.approx(stored["grasp_distance_m"], rel=1e-6)
-        assert recomputed.input_time_s == pytest.approx(stored["input_time_s"], rel=1e-6)
+        assert recomputed.grasp_time_s == pytest.approx(stored["grasp_time_s"], rel=1e-3)
+        assert recomputed.grasp_distance_m == pytest.approx(stored["grasp_distance_m"], rel=1e-3)
+        assert recomputed.input_time_s == pytest.approx(stored["input_time_s"], rel=1e-3)
 
 
 def test_the_experimenters_coding_overrides_and_both_outcomes_are_kept(flow: Flow) -> None:
@@ -375,3 +411,52 @@ def test_bad_input_gets_a_4xx_with_a_json_detail(flow: Flow) -> None:
     ).json()
     assert [p["code"] for p in participants] == ["P01", "P02"]
     assert participants[1]["runs"] == []
+
+
+def test_results_and_run_exports_carry_the_provenance(flow: Flow) -> None:
+    results = flow.client.get(f"/api/studies/{flow.study['id']}/results", headers=AUTH).json()
+    prov = results["provenance"]
+    protocol_file = REPO_ROOT / "studies" / "riso_2023" / "protocol.toml"
+    assert prov["protocol"]["name"] == "riso-2023"
+    assert prov["protocol"]["sha256"] == hashlib.sha256(protocol_file.read_bytes()).hexdigest()
+    assert prov["dependencies"]["numpy"] == np.__version__
+    assert prov["controller"]["shared"]["mode"] == "shared"
+    assert prov["controller"]["human"]["alpha"] == 1.0
+    assert prov["code"]["git_commit"] or prov["code"]["package_version"]
+    # Each finished run records the code it ran with, in the results and in both run exports.
+    assert {r["run_id"] for r in prov["runs"]} == {r["id"] for r in flow.runs}
+    assert all(r["code"] == prov["code"] for r in prov["runs"])
+    for row in _csv(flow, "runs"):
+        run_prov = json.loads(row["provenance"])
+        assert run_prov["protocol"]["sha256"] == prov["protocol"]["sha256"]
+        assert set(run_prov["controller"]) == {row["condition"]}
+        assert row["code_version"] == (
+            prov["code"]["git_commit"] or prov["code"]["package_version"]
+        )
+    assert all(json.loads(r["provenance"])["dependencies"] for r in _json(flow, "runs"))
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "body", "what"),
+    [
+        ("GET", "/api/studies/999999", None, "study 999999"),
+        ("GET", "/api/studies/999999/participants", None, "study 999999"),
+        ("POST", "/api/studies/999999/participants", {"code": "P99"}, "study 999999"),
+        ("GET", "/api/participants/999999", None, "participant 999999"),
+        ("POST", "/api/participants/999999/runs", {"condition": "human"}, "participant 999999"),
+        ("GET", "/api/runs/999999", None, "run 999999"),
+        ("POST", "/api/runs/999999/start", None, "run 999999"),
+        ("GET", "/api/runs/999999/state", None, "run 999999"),
+        ("POST", "/api/runs/999999/operator-token", None, "run 999999"),
+        ("PATCH", "/api/trials/999999", {"note": "x"}, "trial 999999"),
+        ("GET", "/api/studies/999999/results", None, "study 999999"),
+        ("GET", "/api/studies/999999/export/runs.csv", None, "study 999999"),
+    ],
+)
+def test_a_missing_resource_is_a_404_naming_it(
+    flow: Flow, method: str, path: str, body: Any, what: str
+) -> None:
+    # One handler (server.app) turns the data layer's NotFound into this, for every route.
+    resp = flow.client.request(method, path, json=body, headers=AUTH)
+    assert resp.status_code == 404, resp.text
+    assert resp.json() == {"detail": f"{what} not found"}

@@ -30,7 +30,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,12 +40,14 @@ import pytest
 import sqlalchemy as sa
 from websockets.sync.client import ClientConnection, connect
 
+from riso_control.controller import TickRecord
 from riso_control.input_mapping import BUTTON_A, BUTTON_B, N_BUTTONS, GamepadSnapshot
-from server import crud, models, run_control
 from server.config import SQLITE_FILE_NAME, Settings
 from server.context import ServerContext, build_context
-from server.sample_writer import SampleRow
-from server.spool import FileSpool
+from server.db import crud, models
+from server.db.sample_writer import SampleRow
+from server.db.spool import FileSpool
+from server.loop import run_control
 
 log = logging.getLogger(__name__)
 
@@ -109,14 +111,23 @@ class Served:
 
 
 def _serve(data_dir: Path) -> Served:
-    port, viser_port = _free_port(), _free_port()
+    port, view_port, viser_port = _free_port(), _free_port(), _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("RISO_")}
     env.update(RISO_DATA_DIR=str(data_dir), RISO_ADMIN_TOKEN=ADMIN_TOKEN)
     log_path = data_dir / f"serve-{port}.log"
     riso = Path(sys.executable).parent / "riso"
     with log_path.open("wb") as out:
         process = subprocess.Popen(
-            [str(riso), "serve", "--port", str(port), "--viser-port", str(viser_port)],
+            [
+                str(riso),
+                "serve",
+                "--port",
+                str(port),
+                "--view-port",
+                str(view_port),
+                "--viser-port",
+                str(viser_port),
+            ],
             env=env,
             stdout=out,
             stderr=subprocess.STDOUT,
@@ -295,7 +306,9 @@ def _kill_mid_run(served: Served, operator: Operator, db_path: Path, run_id: int
     _assert_ticks_whole(samples)
     assert samples[0][1] == 0.0, "the check below assumes the run's clock started at 0"
     lost_s = server_t_s - samples[-1][1]
-    lost = round(server_t_s / PERIOD_S) + 1 - len(samples)
+    # t_s is the real clock (late ticks leave no tick numbers behind), so the samples lost are
+    # the lost time over the period.
+    lost = max(0, round(lost_s / PERIOD_S))
     _report(
         "kill -9 of run %d: %d samples stored, loop at t=%.3f s, last stored t=%.3f s: "
         "%.3f s (%d samples) lost",
@@ -376,6 +389,11 @@ def test_kill_9_mid_run_loses_under_half_a_second_and_no_trial(tmp_path: Path) -
 
         resumed = api.post(f"/api/runs/{run['id']}/start")
         assert resumed.status_code == 200 and resumed.json()["status"] == "running", resumed.text
+        # The kill is on record as a gap, and the cut-off trial lasted until its last sample.
+        assert [g["kind"] for g in resumed.json()["gaps"]] == ["restart"]
+        assert resumed.json()["gaps"][0]["first_tick"] == len(stored_before)
+        cut = next(t for t in resumed.json()["trials"] if t["index"] == 1)
+        assert cut["duration_s"] > 0.3, cut
         operator = _operator(served, run["operator_token"])
         operator.wait_for_state()
         # The object already attempted is off the table; the others are where they were.
@@ -529,6 +547,7 @@ def _spool_size(ctx: ServerContext) -> tuple[int, int, int]:
     return len(paths), rows, size
 
 
+@pytest.mark.postgres
 @pytest.mark.timeout(300)
 def test_samples_spool_through_a_postgres_outage_none_lost_none_doubled(
     private_postgres: PrivatePostgres, tmp_path: Path
@@ -661,24 +680,23 @@ def test_a_run_finished_just_after_an_outage_gets_its_spooled_samples(tmp_path: 
 
 
 def _row(run_id: int, tick: int) -> SampleRow:
-    return SampleRow.from_arrays(
+    record = replace(
+        TickRecord.empty(),
+        ee_m=np.array([0.3 + 0.001 * tick, 0.0, 0.3]),
+        input_active=True,
+        over_table=True,
+        a_h=np.array([0.1, 0.0, 0.0]),
+        a=np.array([0.1, 0.0, 0.0]),
+        belief=np.full((1, 2), 0.5),
+        grasps=("rigid", "soft"),
+        objects=("Egg",),
+    )
+    return SampleRow.from_tick(
+        record,
         run_id=run_id,
         tick=tick,
         t_s=tick * PERIOD_S,
-        ee_m=[0.3 + 0.001 * tick, 0.0, 0.3],
-        force_n=0.0,
-        pressure_psi=0.0,
-        gripper_width_m=0.08,
-        alpha=1.0,
-        input_active=True,
-        over_table=True,
         loop_dt_s=PERIOD_S,
         trial_index=None,
-        q_rad=np.zeros(7),
-        a_h=[0.1, 0.0, 0.0],
-        a_r=np.zeros(3),
-        a=[0.1, 0.0, 0.0],
-        belief=np.full((1, 2), 0.5),
-        axes=[0.0, -1.0, 0.0, 0.0],
-        buttons=np.zeros(N_BUTTONS),
+        snapshot=GamepadSnapshot((0.0, -1.0, 0.0, 0.0), (0.0,) * N_BUTTONS),
     )

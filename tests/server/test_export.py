@@ -11,17 +11,19 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.export import (
+from server.db.export import (
     CHUNK_BYTES,
     EXPORT_COLUMNS,
     export_csv,
     export_json,
+    export_parquet,
     export_rows,
+    formula_safe,
     iter_csv,
     iter_json,
 )
-from server.models import Sample
-from server.sample_writer import SAMPLE_COLUMNS
+from server.db.models import Sample, Trial
+from server.db.sample_writer import SAMPLE_COLUMNS
 from tests.server.helpers import add_study_tree, add_trial, sample_row
 
 CONTRACT_COLUMNS = {
@@ -108,20 +110,29 @@ def test_trials_export_uses_the_coded_outcome_and_keeps_the_automatic_one(
     assert records[0]["success"] == "1" and records[0]["coded_success"] == ""
 
 
-def test_samples_csv_has_exact_values_in_tick_order_and_only_this_study(
+def test_samples_csv_has_rounded_values_in_tick_order_and_only_this_study(
     session: Session, study: dict[str, int]
 ) -> None:
     records = _csv_records(list(export_csv(session, study_id=study["study_id"], kind="samples")))
     assert list(records[0])[: len(CONTRACT_COLUMNS["samples"])] == CONTRACT_COLUMNS["samples"]
+    # Added columns go at the end: the pressure setpoint came last, after the derived ones.
+    assert list(records[0])[-2:] == ["belief_top_p", "pressure_setpoint_psi"]
     assert len(records) == 35
     first_run = [r for r in records if r["run_id"] == str(study["first_run"])]
     assert [int(r["tick"]) for r in first_run] == list(range(30))
     for record in first_run:
         expected = sample_row(study["first_run"], int(record["tick"]))
-        # Floats come back bit for bit: nothing is rounded on the way out.
-        assert float(record["t_s"]) == expected.t_s
-        assert float(record["ee_z_m"]) == expected.ee_z_m
-        assert float(record["force_n"]) == expected.force_n
+        # Floats are rounded to the sensors' resolution (export.SAMPLE_DIGITS), no further.
+        assert float(record["t_s"]) == round(expected.t_s, 4)
+        assert float(record["ee_z_m"]) == round(expected.ee_z_m, 5)
+        assert float(record["force_n"]) == round(expected.force_n, 2)
+        assert record["force_setpoint_n"] == record["force_n"]
+        # The commanded pad pressure beside the measured one, at the same 0.01 psi.
+        assert expected.pressure_setpoint_psi is not None
+        assert float(record["pressure_setpoint_psi"]) == round(expected.pressure_setpoint_psi, 2)
+        assert float(record["pressure_psi"]) == round(expected.pressure_psi, 2)
+        assert record["participant"] and record["condition"] in ("human", "shared")
+        assert float(record["belief_top_p"]) <= 1.0
         assert record["input_active"] == ("1" if expected.input_active else "0")
         assert record["over_table"] == ("1" if expected.over_table else "0")
         expected_trial = "" if expected.trial_index is None else str(expected.trial_index)
@@ -185,3 +196,35 @@ def test_iter_csv_quotes_text_and_iter_json_nulls_non_finite_floats() -> None:
 def test_unknown_kind_is_refused(session: Session) -> None:
     with pytest.raises(ValueError, match="unknown export kind"):
         list(export_rows(session, study_id=1, kind="events"))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["runs", "trials", "samples"])
+def test_parquet_export_holds_the_same_rows_as_json(
+    session: Session, study: dict[str, int], kind: str
+) -> None:
+    pq = pytest.importorskip("pyarrow.parquet")
+    chunks = list(export_parquet(session, study_id=study["study_id"], kind=kind))  # type: ignore[arg-type]
+    table = pq.read_table(io.BytesIO(b"".join(chunks)))
+    rows = list(export_rows(session, study_id=study["study_id"], kind=kind))  # type: ignore[arg-type]
+    assert table.column_names == list(EXPORT_COLUMNS[kind])  # type: ignore[index]
+    assert table.to_pylist() == rows
+
+
+def test_csv_cells_that_a_spreadsheet_would_run_are_neutralised(
+    session: Session, study: dict[str, int]
+) -> None:
+    trial = session.scalars(sa.select(Trial).limit(1)).one()
+    trial.note = '=HYPERLINK("http://evil","x")'
+    trial.coded_success = False
+    trial.coded_failure_reason = "@SUM(A1)"
+    session.flush()
+    for kind, column, text in (
+        ("trials", "note", "=HYPERLINK"),
+        ("trials", "failure_reason", "@SUM"),
+    ):
+        records = _csv_records(list(export_csv(session, study_id=study["study_id"], kind=kind)))
+        row = next(r for r in records if r["trial_id"] == str(trial.id))
+        assert row[column].startswith("'" + text), row[column]
+    for bad in ("=1+1", "+1", "-1", "@x", "\tx", "\rx"):
+        assert formula_safe(bad) == "'" + bad
+    assert formula_safe(-1.5) == -1.5 and formula_safe("P01") == "P01"

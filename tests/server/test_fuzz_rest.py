@@ -35,9 +35,10 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
 )
 
-from server import models, schemas
+from server.api import schemas
 from server.app import create_app
 from server.context import ServerContext
+from server.db import models
 from tests.server.api_fixtures import AUTH, server_context
 from tests.server.fuzz_counts import record_counts
 
@@ -77,6 +78,7 @@ BODY_MODELS: dict[str, type[BaseModel]] = {
     "POST /api/participants/{participant_id}/runs": schemas.RunCreate,
     "PATCH /api/trials/{trial_id}": schemas.TrialUpdate,
     "POST /api/estop": schemas.EstopRequest,
+    "POST /console/link-status": schemas.LinkStatusQuery,
 }
 
 _counts: dict[str, collections.Counter[str]] = collections.defaultdict(collections.Counter)

@@ -216,6 +216,8 @@ def snapshot(ctx: ServerContext) -> dict[str, Any]:
         "seq": view.seq,
         "estop": loop.station.controller.estop,
         "console": (loop.console.visible, loop.console.gamepad_connected, loop.console.connected),
+        # Each socket's own state and who controls each run (issue 13).
+        "sockets": loop.console_states(),
         "ee": None if ee is None else [float(v) for v in ee],
     }
 
@@ -224,6 +226,7 @@ def assert_unchanged(before: dict[str, Any], after: dict[str, Any], what: str) -
     assert after["seq"] == before["seq"], what
     assert after["estop"] == before["estop"], what
     assert after["console"] == before["console"], what
+    assert after["sockets"] == before["sockets"], what
     if before["ee"] is not None:
         assert after["ee"] == pytest.approx(before["ee"], abs=1e-6), what
 
@@ -233,7 +236,9 @@ def next_reply(ws: WebSocketTestSession, timeout_s: float = 2.0) -> dict[str, An
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         message = json.loads(ws.receive_text())
-        if message.get("type") != "state":
+        # ``control`` says the socket's role (on connect, on change) and ``scene`` the table (on
+        # connect): neither is a reply to a frame.
+        if message.get("type") not in ("state", "control", "scene"):
             return message  # type: ignore[no-any-return]
     return None
 
@@ -243,7 +248,7 @@ def settle(ws: WebSocketTestSession) -> None:
     end = time.monotonic() + SETTLE_S
     while time.monotonic() < end:
         message = json.loads(ws.receive_text())
-        assert message["type"] == "state", message
+        assert message["type"] in ("state", "control", "scene"), message
 
 
 def prime(served: Served, ws: WebSocketTestSession, seq: int) -> None:
@@ -378,7 +383,7 @@ def test_frames_over_the_size_limit_are_refused_whatever_they_hold(
     while served.ctx.loop.view.seq != seq:
         assert time.monotonic() < deadline, "a frame at the size limit was refused"
         reply = json.loads(socket.receive_text())
-        assert reply["type"] == "state", reply
+        assert reply["type"] in ("state", "control", "scene"), reply
 
 
 def test_more_than_240_frames_in_a_second_get_errors(

@@ -111,9 +111,20 @@ class Console:
         }
         self.ws.send(json.dumps(frame))
 
-    def hold(self, axes: list[float], seconds: float, hz: float = 60.0) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+    def hold(
+        self, axes: list[float], robot_s: float, hz: float = 60.0, wall_timeout_s: float = 30.0
+    ) -> None:
+        """Send ``axes`` at ``hz`` until the robot's clock (the states' ``t_s``) has run
+        ``robot_s``: franky-sim runs slower than real time, by how much depends on the machine's
+        load, so a hold timed on the wall clock drives the arm a varying distance."""
+        wait_until(lambda: bool(self.states), "a state message")
+        t0_s = self.states[-1]["t_s"]
+        wall_end = time.monotonic() + wall_timeout_s
+        while self.states[-1]["t_s"] - t0_s < robot_s:
+            if time.monotonic() > wall_end:
+                raise AssertionError(
+                    f"the robot's clock ran under {robot_s} s in {wall_timeout_s} s"
+                )
             self.send(axes)
             time.sleep(1.0 / hz)
 
@@ -127,7 +138,7 @@ class Console:
 
 
 @pytest.fixture
-def served(franky_sim_at_start: str, tmp_path: Path) -> Iterator[tuple[str, Any, Path]]:
+def served(franky_sim: str, tmp_path: Path) -> Iterator[tuple[str, Any, Path]]:
     """``riso serve --backend hardware`` on free ports; yields (base URL, emulator, data dir)."""
     pytest.importorskip("serial", reason="pyserial missing: pip install 'riso[serial]'")
     from riso_control.drivers.firmware_emulator import FirmwareEmulator
@@ -136,7 +147,7 @@ def served(franky_sim_at_start: str, tmp_path: Path) -> Iterator[tuple[str, Any,
     with FirmwareEmulator(tmp_path / "ttyPAD") as emulator:
         rig = tmp_path / "rig.toml"
         rig.write_text(
-            RIG_TOML.format(host=franky_sim_at_start, port=emulator.port, psi=PSI, volts=VOLTS),
+            RIG_TOML.format(host=franky_sim, port=emulator.port, psi=PSI, volts=VOLTS),
             "utf-8",
         )
         port = _free_port()
@@ -150,7 +161,8 @@ def served(franky_sim_at_start: str, tmp_path: Path) -> Iterator[tuple[str, Any,
         with log_path.open("w") as log_file:
             proc = subprocess.Popen(
                 [*_riso(), "serve", "--backend", "hardware",
-                 "--rig", str(rig), "--port", str(port), "--viser-port", str(_free_port())],
+                 "--rig", str(rig), "--port", str(port), "--view-port", str(_free_port()),
+                 "--viser-port", str(_free_port())],
                 cwd=ROOT, env=env, stdout=log_file, stderr=subprocess.STDOUT,
             )  # fmt: skip
             base = f"http://127.0.0.1:{port}"
@@ -207,7 +219,8 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
             assert {o["name"] for o in start["objects"]} == {p["name"] for p in run["layout"]}
             assert start["belief"]["objects"]
 
-            console.hold(FORWARD, 1.0)
+            # One second of the robot's clock with the stick forward.
+            console.hold(FORWARD, robot_s=1.0)
             moved = console.applied()
             dx, dy, dz = (e - s for e, s in zip(moved["ee"], start["ee"], strict=True))
             # The franky-sim arm drove forward (``ee`` is the pose of its measured joints).
@@ -241,8 +254,8 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
         assert finished.status_code == 200, finished.text
         body = finished.json()
         assert body["status"] == "finished"
-        # Input time (per object) comes from the recorded samples, on the robot's clock: the
-        # second the stick was held, less what franky-sim runs slower than real time.
+        # Input time (per object) comes from the recorded samples, on the robot's clock: about
+        # the second the stick was held.
         assert body["metrics"]["input_time_s"] * body["n_objects"] > 0.3
 
         # The participant's second run drives the same rig: its connection is kept, not made

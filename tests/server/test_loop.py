@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -11,15 +12,17 @@ from typing import Any
 
 import pytest
 
+from riso_control.backends.sim import SimBackend
 from riso_control.controller import Controller
-from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
-from riso_control.sim.world import Simulator, random_layout
-from riso_control.station import SimBackend, Station
+from riso_control.input_mapping import BUTTON_LB, BUTTON_RB, N_BUTTONS, GamepadSnapshot
+from riso_control.scene import random_layout
+from riso_control.sim.world import Simulator
+from riso_control.station import Station
 from server.context import idle_station
-from server.db import make_engine, make_session_factory, upgrade_to_head
-from server.loop import ControlLoop
-from server.recording import DbWorker, RunRecorder
-from server.sample_writer import SampleWriter
+from server.db.engine import make_engine, make_session_factory, upgrade_to_head
+from server.db.sample_writer import SampleWriter
+from server.loop.control_loop import ControlLoop
+from server.loop.recording import DbWorker, RunRecorder
 from studies.protocol import load_protocol
 from tests.server.helpers import add_study_tree
 
@@ -187,11 +190,11 @@ def test_a_tick_that_raises_does_not_stop_the_loop(rig: LoopRig) -> None:
     station_tick = rig.loop.station.tick
     calls = {"n": 0}
 
-    def flaky_tick(snapshot: Any) -> Any:
+    def flaky_tick(snapshot: Any, *args: Any) -> Any:
         calls["n"] += 1
         if calls["n"] == 5:
             raise RuntimeError("simulated driver fault")
-        return station_tick(snapshot)
+        return station_tick(snapshot, *args)
 
     rig.loop.station.tick = flaky_tick  # type: ignore[method-assign]
     _run_until(rig, 30)
@@ -201,3 +204,108 @@ def test_a_tick_that_raises_does_not_stop_the_loop(rig: LoopRig) -> None:
     assert rig.loop.view.tick is not None and rig.loop.view.tick.record.estop
     rig.loop.submit_input(rig.run_id, FORWARD, seq=1)
     assert list(_tick(rig).record.a) == [0.0, 0.0, 0.0]
+
+
+def test_samples_carry_the_measured_period_and_the_real_time_so_late_ticks_show(
+    rig: LoopRig, tmp_path: Path
+) -> None:
+    """Ticks at 10 ms, then one 35 ms late: the stored loop_dt_s and t_s say so (issue 13 §5)."""
+    import sqlalchemy as sa
+
+    from server.db import models
+
+    periods_s = [PERIOD_S] * 5 + [0.045] + [PERIOD_S] * 4
+    for dt_s in periods_s:
+        rig.clock.now_s += dt_s
+        rig.loop.step(rig.clock())
+    assert rig.writer.flush(5.0)
+    with rig.writer._engine.connect() as connection:  # the writer's own database
+        rows = connection.execute(
+            sa.select(models.Sample.tick, models.Sample.t_s, models.Sample.loop_dt_s,
+                      models.Sample.started_unix_s)
+            .where(models.Sample.run_id == rig.run_id)
+            .order_by(models.Sample.tick)
+        ).all()  # fmt: skip
+    assert [r.tick for r in rows] == list(range(len(periods_s)))
+    # The first tick's period is nominal; every later one is what the clock measured.
+    assert [round(r.loop_dt_s, 6) for r in rows[1:]] == [round(p, 6) for p in periods_s[1:]]
+    # t_s is seconds since the run started on the real clock: the late tick is 45 ms after the
+    # one before it, not 10 ms as a tick count would say.
+    steps = [round(b.t_s - a.t_s, 6) for a, b in itertools.pairwise(rows)]
+    assert steps == [round(p, 6) for p in periods_s[1:]]
+    assert rows[0].t_s == 0.0
+    assert all(r.started_unix_s is not None and r.started_unix_s > 1.7e9 for r in rows)
+
+
+def _with_presses(totals: dict[int, int]) -> tuple[int, ...]:
+    return tuple(totals.get(i, 0) for i in range(N_BUTTONS))
+
+
+def test_presses_of_snapshots_replaced_before_a_tick_are_all_applied(rig: LoopRig) -> None:
+    start_psi = _tick(rig).record.pressure_setpoint_psi
+    neutral = GamepadSnapshot.neutral()
+    first = rig.loop.open_console(rig.run_id)
+    # Three LB taps, each in its own frame, all arriving between two ticks: only the last frame
+    # is ever read, and its totals carry all three.
+    for seq, total in enumerate((1, 2, 3), start=1):
+        assert rig.loop.submit_input(
+            rig.run_id, neutral, seq, first, press_totals=_with_presses({BUTTON_LB: total})
+        )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi - 6.0)
+    # The same totals again are no new press.
+    rig.loop.submit_input(rig.run_id, neutral, 4, first, press_totals=_with_presses({BUTTON_LB: 3}))
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi - 6.0)
+    # A new socket counts from zero: its first press is one step, not a negative one.
+    second = rig.loop.open_console(rig.run_id)
+    rig.loop.close_console(first)
+    assert rig.loop.submit_input(
+        rig.run_id, neutral, 1, second, press_totals=_with_presses({BUTTON_LB: 1})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi - 8.0)
+
+
+def test_presses_while_the_console_is_hidden_never_fire_later(rig: LoopRig) -> None:
+    start_psi = _tick(rig).record.pressure_setpoint_psi
+    neutral = GamepadSnapshot.neutral()
+    console = rig.loop.open_console(rig.run_id)
+    rig.loop.set_socket_status(console, visible=False)
+    rig.loop.submit_input(
+        rig.run_id, neutral, 1, console, press_totals=_with_presses({BUTTON_RB: 2})
+    )
+    _tick(rig)
+    rig.loop.set_socket_status(console, visible=True)
+    rig.loop.submit_input(
+        rig.run_id, neutral, 2, console, press_totals=_with_presses({BUTTON_RB: 2})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi)
+
+
+def test_overruns_are_summarised_at_most_once_a_minute(
+    rig: LoopRig, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG, logger="server.loop.control_loop")
+    for k in range(500):
+        rig.loop._note_overrun(1000.0 + k * 0.05, 0.011 + (0.03 if k == 7 else 0.0))
+    lines = [r.getMessage() for r in caplog.records if "overrun" in r.getMessage()]
+    # 25 s of overruns: the first is reported at once, the rest wait for the minute.
+    assert len(lines) == 1 and lines[0].startswith("control loop: 1 overrun(s)")
+    rig.loop._note_overrun(1061.0, 0.012)
+    lines = [r.getMessage() for r in caplog.records if "overrun" in r.getMessage()]
+    assert len(lines) == 2
+    assert "500 overrun(s)" in lines[1] and "worst 41.0 ms" in lines[1]
+
+
+def test_the_cli_keeps_third_party_info_lines_quiet_unless_verbose() -> None:
+    from server.cli import configure_logging
+
+    try:
+        configure_logging(verbose=False)
+        assert not logging.getLogger("alembic.runtime.migration").isEnabledFor(logging.INFO)
+        assert not logging.getLogger("httpx").isEnabledFor(logging.INFO)
+        assert logging.getLogger("server.main").isEnabledFor(logging.INFO)
+        configure_logging(verbose=True)
+        assert logging.getLogger("httpx").isEnabledFor(logging.INFO)
+    finally:
+        for name in ("riso", "riso_control", "server", "studies", "alembic"):
+            logging.getLogger(name).setLevel(logging.NOTSET)
+        logging.getLogger().setLevel(logging.WARNING)

@@ -10,9 +10,9 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.models import Event, Participant, Run, Sample, Study, Trial
-from server.packing import pack_f32, unpack_f32
-from server.sample_writer import SAMPLE_COLUMNS
+from server.db.models import Event, Participant, Run, Sample, Study, Trial
+from server.db.packing import pack_f32, unpack_f32
+from server.db.sample_writer import SAMPLE_COLUMNS
 from tests.server.helpers import PROTOCOL_SPEC, add_study_tree, add_trial, sample_row
 
 

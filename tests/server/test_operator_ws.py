@@ -6,6 +6,7 @@ the client is the ``websockets`` library speaking to it over TCP, as the browser
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import threading
@@ -23,7 +24,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from server.app import create_app
-from server.bench_loop import gamepad_frame, serve_in_thread
+from server.bench.loop import gamepad_frame, serve_in_thread
 from server.context import ServerContext
 from tests.server.api_fixtures import AUTH, server_context
 
@@ -53,7 +54,15 @@ class Operator:
     ws: ClientConnection
     states: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
     others: list[dict[str, Any]] = field(default_factory=list)
+    #: ``control`` messages (this socket's role), apart from replies to its frames.
+    controls: list[dict[str, Any]] = field(default_factory=list)
+    #: ``scene`` messages (the table and bin, on connect).
+    scenes: list[dict[str, Any]] = field(default_factory=list)
+    #: Every message's type, in order.
+    order: list[str] = field(default_factory=list)
     last_seq: int = -1
+    #: When the reader saw the socket close (monotonic s), None while it is open.
+    closed_s: float | None = None
 
     def __post_init__(self) -> None:
         self._thread = threading.Thread(target=self._read, daemon=True)
@@ -63,12 +72,19 @@ class Operator:
         try:
             for message in self.ws:
                 data = json.loads(message)
+                self.order.append(data["type"])
                 if data["type"] == "state":
                     self.states.append((time.monotonic(), data))
+                elif data["type"] == "control":
+                    self.controls.append(data)
+                elif data["type"] == "scene":
+                    self.scenes.append(data)
                 else:
                     self.others.append(data)
         except Exception:
-            return
+            pass
+        finally:
+            self.closed_s = time.monotonic()
 
     def hold(self, axes: list[float], seconds: float, hz: float = 60.0) -> float:
         """Sends the same stick for ``seconds`` at ``hz``; returns when the last one went out."""
@@ -98,10 +114,10 @@ def wait_until(predicate: Any, what: str, timeout_s: float = 2.0) -> None:
         time.sleep(0.005)
 
 
-@pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    """A served server with a started human-condition run."""
-    with server_context("sqlite", Path(tmp_path_factory.mktemp("ws"))) as ctx:
+@contextlib.contextmanager
+def serve(data_dir: Path) -> Iterator[Served]:
+    """A served server on SQLite in ``data_dir`` with a started human-condition run."""
+    with server_context("sqlite", data_dir) as ctx:
         app = create_app(ctx.settings, context=ctx)
         with serve_in_thread(app) as base_url, httpx.Client(
             base_url=base_url, headers=AUTH, timeout=30.0
@@ -118,6 +134,20 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
             yield Served(ctx, app, api, base_url.replace("http", "ws"), run.json())
 
 
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """Shared by the module's tests, which leave its run running."""
+    with serve(Path(tmp_path_factory.mktemp("ws"))) as s:
+        yield s
+
+
+@pytest.fixture
+def served_alone(tmp_path: Path) -> Iterator[Served]:
+    """A server of the test's own, for a test that ends the run."""
+    with serve(tmp_path) as s:
+        yield s
+
+
 @pytest.fixture
 def operator(served: Served) -> Iterator[Operator]:
     op = Operator(connect(served.ws_url(served.run["operator_token"]), open_timeout=5))
@@ -125,8 +155,10 @@ def operator(served: Served) -> Iterator[Operator]:
         yield op
     finally:
         op.close()
-        # The next test starts from an arm at rest.
+        # The next test starts from an arm at rest, the e-stop released (a test that latched
+        # it and failed before its own reset would leave it latched).
         wait_until(lambda: not any(served.ctx.loop.view.tick.record.a), "the arm to stop")
+        served.api.post("/api/estop/reset").raise_for_status()
 
 
 def test_an_invalid_token_is_refused(served: Served) -> None:
@@ -141,6 +173,34 @@ def test_an_invalid_token_is_refused(served: Served) -> None:
     ):
         pass
     assert refused.value.code == 4401
+
+
+def test_the_socket_opens_with_the_stations_scene(served: Served, operator: Operator) -> None:
+    operator.latest()
+    assert operator.order[0] == "scene" and len(operator.scenes) == 1
+    scene = operator.scenes[0]
+    geometry = served.ctx.scene
+    table = geometry.table
+    assert scene["table"] == {
+        "x_min_m": table.x_min, "x_max_m": table.x_max, "y_min_m": table.y_min,
+        "y_max_m": table.y_max,
+    }  # fmt: skip
+    assert scene["bin"]["y_max_m"] == geometry.bin.y_max
+    assert scene["placement"]["x_min_m"] == geometry.placement.x_min
+    assert scene["table_z_m"] == geometry.table_z_m
+    assert scene["bin_height_m"] == geometry.bin_height_m
+
+
+def test_the_rest_scene_is_the_sockets_scene_and_needs_the_admin_token(
+    served: Served, operator: Operator
+) -> None:
+    """The dashboard's setup sheet reads GET /api/scene: the same scene as the console's."""
+    operator.latest()
+    scene = served.api.get("/api/scene")
+    assert scene.status_code == 200, scene.text
+    assert scene.json() == operator.scenes[0]
+    anonymous = httpx.get(f"{served.api.base_url}/api/scene")
+    assert anonymous.status_code == 401
 
 
 def test_a_stick_held_forward_moves_the_end_effector_forward(
@@ -247,10 +307,84 @@ def test_an_estop_frame_latches_the_estop(served: Served, operator: Operator) ->
     wait_until(lambda: not operator.latest()["estop"], "the estop reset")
 
 
-def test_the_operator_token_expires_when_the_run_ends(served: Served) -> None:
+def test_the_operator_token_expires_when_the_run_ends(served_alone: Served) -> None:
+    # It ends the run: on the shared server, the tests after it could not connect (HTTP 403).
+    served = served_alone
     finished = served.api.post(f"/api/runs/{served.run['id']}/finish")
     assert finished.status_code == 200, finished.text
     assert finished.json()["status"] == "finished"
     assert finished.json()["metrics"]["grasp_time_s"] is not None
     with pytest.raises(InvalidStatus):
         connect(served.ws_url(served.run["operator_token"]), open_timeout=5)
+
+
+def test_reissuing_the_link_closes_the_old_links_open_socket_at_once(
+    served_alone: Served,
+) -> None:
+    served = served_alone
+    old = Operator(connect(served.ws_url(served.run["operator_token"]), open_timeout=5))
+    viewer = Operator(connect(served.ws_url(served.run["operator_token"]), open_timeout=5))
+    holding = threading.Event()
+    holding.set()
+
+    def keep_driving() -> None:
+        # The old console keeps sending a forward stick at 60 Hz until its socket is gone.
+        while holding.is_set() and old.closed_s is None:
+            old.last_seq = next(_seq)
+            with contextlib.suppress(Exception):
+                old.ws.send(gamepad_frame(old.last_seq, FORWARD))
+            time.sleep(1.0 / 60.0)
+
+    driver = threading.Thread(target=keep_driving, daemon=True)
+    driver.start()
+    try:
+        wait_until(lambda: old.latest()["velocity"][0] > 0.05, "the old link driving the arm")
+        sent_s = time.monotonic()
+        fresh = served.api.post(f"/api/runs/{served.run['id']}/operator-token")
+        returned_s = time.monotonic()
+        assert fresh.status_code == 200, fresh.text
+        # When the request returns, the loop holds no input of the old link any more: its next
+        # tick commands nothing, though the old socket was still sending.
+        loop = served.ctx.loop
+
+        def commanded() -> bool:
+            tick = loop.view.tick
+            return tick is not None and any(abs(v) > 1e-9 for v in tick.record.a)
+
+        stopped_s = None
+        while time.monotonic() - returned_s < 1.0:
+            if not commanded():
+                stopped_s = time.monotonic()
+                break
+            time.sleep(0.001)
+        # Every socket of the old link is closed, with the code and reason the console shows.
+        wait_until(lambda: old.closed_s is not None and viewer.closed_s is not None,
+                   "the old link's sockets to close", timeout_s=1.0)  # fmt: skip
+        for op in (old, viewer):
+            assert op.ws.close_code == 4410, op.ws.close_code
+            assert op.ws.close_reason == "this link was replaced"
+        assert old.closed_s is not None and stopped_s is not None
+        print(f"request {1e3 * (returned_s - sent_s):.1f} ms; socket closed "
+              f"{1e3 * (old.closed_s - returned_s):+.1f} ms and the command was zero "
+              f"{1e3 * (stopped_s - returned_s):+.1f} ms after it returned")  # fmt: skip
+        # One tick is 10 ms; the bound leaves room for this VM's scheduling (tens of ms).
+        assert old.closed_s - returned_s < 0.1
+        assert stopped_s - returned_s < 0.1
+        applied_seq = loop.view.seq
+        time.sleep(0.3)
+        # Nothing of the old link was applied since, and the arm came to rest.
+        after = served.api.get(f"/api/runs/{served.run['id']}/state").json()
+        assert after["seq"] == applied_seq and after["velocity"] == [0.0, 0.0, 0.0]
+        # The old link is refused from now on; the new one opens.
+        with pytest.raises(InvalidStatus):
+            connect(served.ws_url(served.run["operator_token"]), open_timeout=5)
+        new = Operator(connect(served.ws_url(fresh.json()["operator_token"]), open_timeout=5))
+        try:
+            assert new.latest()["run_status"] == "running"
+        finally:
+            new.close()
+    finally:
+        holding.clear()
+        driver.join(2.0)
+        old.close()
+        viewer.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Iterator
@@ -12,9 +13,14 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from server.models import Sample
-from server.packing import unpack_f32
-from server.sample_writer import SampleWriter
+from riso_control.catalog import load_catalog
+from riso_control.controller import Controller, ControllerConfig, TickRecord
+from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot, OperatorCommand
+from riso_control.scene import random_layout
+from riso_control.sim import Simulator
+from server.db.models import Sample
+from server.db.packing import unpack_f32
+from server.db.sample_writer import SAMPLE_COLUMNS, SampleRow, SampleWriter
 from tests.server.helpers import sample_row
 
 pytestmark = pytest.mark.timeout(60)
@@ -176,3 +182,78 @@ def test_submit_after_close_is_refused(engine: sa.Engine, committed_run: int) ->
     assert writer.close(timeout_s=10)
     assert not writer.submit(sample_row(committed_run, 1))
     assert _ticks(engine, committed_run) == [0]
+
+
+def _live_records(n_ticks: int) -> list[TickRecord]:
+    """Ticks of the real controller on the simulator: the operator drives forward and lowers the
+    pad pressure a little every tick, so the commanded and the measured pressure differ."""
+    specs = load_catalog()
+    sim = Simulator(specs, random_layout(specs, 4))
+    controller = Controller(ControllerConfig(mode="shared"))
+    controller.set_objects(sim.object_views())
+    command = OperatorCommand(np.array([0.05, 0.0, 0.0]), True, d_pressure_psi=-0.37)
+    records = []
+    for _ in range(n_ticks):
+        robot_command, record = controller.tick(sim.state(), command)
+        sim.apply(robot_command)
+        sim.step()
+        records.append(record)
+    return records
+
+
+def test_a_sample_written_from_a_tick_carries_its_pressure_setpoint(
+    engine: sa.Engine, committed_run: int
+) -> None:
+    records = _live_records(20)
+    snapshot = GamepadSnapshot((0.0, -0.4, 0.0, 0.0), (0.0,) * N_BUTTONS)
+    with SampleWriter(engine) as writer:
+        for tick, record in enumerate(records):
+            row = SampleRow.from_tick(
+                record, run_id=committed_run, tick=tick, t_s=0.01 * tick, loop_dt_s=0.01,
+                trial_index=None, snapshot=snapshot,
+            )  # fmt: skip
+            assert writer.submit(row)
+        assert writer.flush(timeout_s=30)
+    with engine.connect() as connection:
+        stored = connection.execute(
+            sa.select(Sample.pressure_setpoint_psi, Sample.pressure_psi)
+            .where(Sample.run_id == committed_run)
+            .order_by(Sample.tick)
+        ).all()
+    assert [s for s, _ in stored] == [r.pressure_setpoint_psi for r in records]
+    assert [p for _, p in stored] == [r.pressure_psi for r in records]
+    # The operator's command, not the regulator's reading: 20 steps of -0.37 psi.
+    assert stored[-1][0] == pytest.approx(-7.4)
+    assert stored[-1][0] != stored[-1][1]
+
+
+def test_a_row_reads_back_as_the_tick_it_was_written_from() -> None:
+    record = _live_records(30)[-1]
+    row = SampleRow.from_tick(
+        record, run_id=1, tick=29, t_s=0.29, loop_dt_s=0.01, trial_index=0,
+        snapshot=GamepadSnapshot.neutral(),
+    )  # fmt: skip
+    back = row.to_record(objects=record.objects, grasps=record.grasps, mode=record.mode)
+    stored = {f.name for f in dataclasses.fields(SampleRow)} | {"ee_m"}
+    for f in dataclasses.fields(TickRecord):
+        mine, theirs = getattr(back, f.name), getattr(record, f.name)
+        if f.name == "t_s":
+            assert mine == 0.29  # the run's clock, as stored
+        elif f.name in stored or f.name == "grasp_pos_m":
+            # Stored (vectors as float32), or recomputed from what is stored.
+            np.testing.assert_allclose(mine, theirs, atol=1e-6, err_msg=f.name)
+        elif f.name in ("objects", "grasps", "mode"):
+            assert mine == theirs
+        else:
+            # Not stored: the "no run yet" value, never a made-up one.
+            empty = getattr(TickRecord.empty(), f.name)
+            np.testing.assert_array_equal(mine, empty, err_msg=f.name)
+    with pytest.raises(ValueError, match="labels"):
+        row.to_record(objects=record.objects[:-1])
+
+
+def test_every_sample_row_field_is_a_samples_column_of_the_same_nullability() -> None:
+    table = Sample.__table__
+    assert set(SAMPLE_COLUMNS) == set(table.c.keys())
+    for f in dataclasses.fields(SampleRow):
+        assert table.c[f.name].nullable == ("None" in str(f.type)), f.name

@@ -8,6 +8,7 @@ loopback, and participants are known only by a pseudonymous code.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import secrets
 import stat
@@ -23,11 +24,12 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from server import main, models
+from server import main
 from server.api.routes.operator_ws import CLOSE_UNAUTHORISED
 from server.app import create_app
 from server.config import Settings
 from server.context import ServerContext
+from server.db import models
 from server.security import hash_token, resolve_admin_token, tokens_equal
 from tests.server.api_fixtures import ADMIN_TOKEN, AUTH, server_context
 
@@ -71,9 +73,10 @@ class Served:
         return body
 
 
-@pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    with server_context("sqlite", Path(tmp_path_factory.mktemp("security"))) as ctx:
+@contextlib.contextmanager
+def serve(data_dir: Path) -> Iterator[Served]:
+    """A server on SQLite in ``data_dir`` with one running run and one ready run."""
+    with server_context("sqlite", data_dir) as ctx:
         app = create_app(ctx.settings, context=ctx)
         with TestClient(app) as client:
             study = client.post("/api/studies", json={"name": "sec"}, headers=AUTH).json()
@@ -83,6 +86,20 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
             assert started.json()["status"] == "running", started.text
             s.ready = s.new_run("P02")
             yield s
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """Shared by the module's tests, which leave its running run running."""
+    with serve(Path(tmp_path_factory.mktemp("security"))) as s:
+        yield s
+
+
+@pytest.fixture
+def served_alone(tmp_path: Path) -> Iterator[Served]:
+    """A server of the test's own, for a test that ends the running run."""
+    with serve(tmp_path) as s:
+        yield s
 
 
 def refused(client: TestClient, token: str) -> bool:
@@ -205,6 +222,11 @@ def test_another_runs_token_cannot_drive_the_running_run(served: Served) -> None
         f"/ws/operator?token={served.ready['operator_token']}"
     ) as ws:
         ws.send_text(json.dumps({"type": "ping", "t_ms": 1.0}))
+        # It controls its own (ready) run, which gives it nothing over the running one.
+        # The scene it draws comes first (the station's table, nothing of any run).
+        assert json.loads(ws.receive_text())["type"] == "scene"
+        first = json.loads(ws.receive_text())
+        assert first["type"] == "control" and first["reason"] == "connected", first
         # No state of the running run comes before the pong: this socket is not its console.
         assert json.loads(ws.receive_text()) == {"type": "pong", "t_ms": 1.0}
         for i in range(30):
@@ -224,7 +246,10 @@ def test_another_runs_token_cannot_drive_the_running_run(served: Served) -> None
 
 
 @pytest.mark.parametrize("end", ["finish", "abort"])
-def test_an_operator_token_expires_with_its_run(served: Served, end: str) -> None:
+def test_an_operator_token_expires_with_its_run(served_alone: Served, end: str) -> None:
+    # It finishes the running run to start its own: on the shared server, the tests after it
+    # would find no run running.
+    served = served_alone
     run = served.new_run(f"X-{end}")
     token = run["operator_token"]
     # Ready: the console may connect before the experimenter starts the run.
@@ -310,3 +335,19 @@ def test_a_participant_code_must_be_pseudonymous(served: Served, code: str) -> N
 def test_pseudonymous_codes_are_accepted(served: Served) -> None:
     for code in ("P03", "s-04_b"):
         served.new_participant(code)
+
+
+@pytest.mark.parametrize("suffix", ["%0A", "%20", "%09", "%00"])
+def test_a_path_parameter_with_whitespace_is_refused_and_changes_nothing(
+    served: Served, suffix: str
+) -> None:
+    # "1\n" would parse as the int 1 and add a participant to study 1 (found by schemathesis).
+    with served.ctx.sessions() as session:
+        before = session.scalar(sa.select(sa.func.count()).select_from(models.Participant))
+    resp = served.client.post(
+        f"/api/studies/{served.study_id}{suffix}/participants", json={"code": "P77"}, headers=AUTH
+    )
+    assert resp.status_code == 404, resp.text
+    with served.ctx.sessions() as session:
+        after = session.scalar(sa.select(sa.func.count()).select_from(models.Participant))
+    assert after == before

@@ -20,16 +20,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from riso_control.backends.base import Backend
+from riso_control.backends.sim import SimBackend
 from riso_control.controller import Controller
 from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
 from riso_control.records import RobotCommand
-from riso_control.sim.world import Simulator, random_layout
-from riso_control.station import Backend, SimBackend, Station
+from riso_control.scene import random_layout
+from riso_control.sim.world import Simulator
+from riso_control.station import Station
 from server.context import idle_station
-from server.db import make_engine, make_session_factory, upgrade_to_head
-from server.loop import ControlLoop
-from server.recording import DbWorker, RunRecorder
-from server.sample_writer import SampleWriter
+from server.db.engine import make_engine, make_session_factory, upgrade_to_head
+from server.db.sample_writer import SampleWriter
+from server.loop.control_loop import ControlLoop
+from server.loop.recording import DbWorker, RunRecorder
 from studies.protocol import load_protocol
 from tests.server.helpers import add_study_tree
 
@@ -219,13 +222,12 @@ class RobotTick:
 @pytest.mark.serial_emulator
 @pytest.mark.timeout(120)
 def test_the_rig_stops_within_250_ms_of_the_last_input_on_the_robot_clock(
-    franky_sim_at_start: str, tmp_path: Path
+    franky_sim: str, tmp_path: Path
 ) -> None:
-    franky_sim = franky_sim_at_start
     pytest.importorskip("serial", reason="pyserial missing: pip install 'riso[serial]'")
+    from riso_control.backends.rig import RigBackend, planned_views
     from riso_control.drivers.firmware_emulator import FirmwareEmulator
     from riso_control.drivers.franka import FrankaArm, FrankaHand
-    from riso_control.drivers.hardware import RigBackend, planned_views
     from riso_control.drivers.pressure_serial import PressureCalibration, SerialPressureRegulator
 
     protocol = load_protocol("riso-2023")

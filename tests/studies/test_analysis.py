@@ -19,10 +19,15 @@ from studies.analysis import (
     analyze,
     ci95_dz,
     n_for_power,
+    replications_table,
     results_table,
+    summarize_replications,
 )
+from studies.protocol import load_protocol
+from studies.provenance import study_provenance
 
 SCHEMA_PATH = Path(studies.__file__).parent / "results.schema.json"
+PROVENANCE = study_provenance(load_protocol(), ("human", "shared"))
 
 OBJECTS = [
     {"name": "Chocolate Syrup", "grasp": "rigid"},
@@ -60,21 +65,23 @@ def known_runs() -> list[RunSummary]:
 
 
 def validate(results: dict[str, Any]) -> None:
+    """Validates analyze's output as the results JSON, which always carries a provenance."""
     schema = json.loads(SCHEMA_PATH.read_text())
     jsonschema.Draft202012Validator.check_schema(schema)
-    jsonschema.Draft202012Validator(schema).validate(results)
+    with_provenance = {**results, "provenance": PROVENANCE}
+    jsonschema.Draft202012Validator(schema).validate(with_provenance)
 
 
 def test_t_and_p_match_scipy_paired_t_test() -> None:
     entry = analyze(known_runs(), objects=OBJECTS)["metrics"]["grasp_time_s"]
-    expected = stats.ttest_rel(SHARED_TIME_S, HUMAN_TIME_S)
+    expected = stats.ttest_rel(HUMAN_TIME_S, SHARED_TIME_S)
     assert entry["t"] == pytest.approx(float(expected.statistic))
     assert entry["p"] == pytest.approx(float(expected.pvalue))
     assert entry["df"] == 5
     assert entry["n"] == 6
-    assert entry["diff"] == "shared - human"
-    # Shared is faster, so shared - human is negative.
-    assert entry["t"] < 0.0
+    # The paper's sign convention: Human − Shared, so Shared being faster gives a positive t.
+    assert entry["diff"] == "human - shared"
+    assert entry["t"] > 0.0 and entry["dz"] > 0.0
 
 
 def test_means_and_standard_errors_per_condition() -> None:
@@ -87,7 +94,7 @@ def test_means_and_standard_errors_per_condition() -> None:
 
 def test_dz_is_mean_difference_over_its_standard_deviation() -> None:
     entry = analyze(known_runs(), objects=OBJECTS)["metrics"]["grasp_time_s"]
-    diff = [s - h for s, h in zip(SHARED_TIME_S, HUMAN_TIME_S, strict=True)]
+    diff = [h - s for s, h in zip(SHARED_TIME_S, HUMAN_TIME_S, strict=True)]
     mean = sum(diff) / len(diff)
     sd = math.sqrt(sum((d - mean) ** 2 for d in diff) / (len(diff) - 1))
     assert entry["dz"] == pytest.approx(mean / sd)
@@ -159,10 +166,10 @@ def test_power_sample_size_is_the_smallest_that_reaches_80_percent() -> None:
 
 def test_wilcoxon_and_shapiro_are_reported() -> None:
     entry = analyze(known_runs(), objects=OBJECTS)["metrics"]["grasp_time_s"]
-    expected = stats.wilcoxon(SHARED_TIME_S, HUMAN_TIME_S)
+    expected = stats.wilcoxon(HUMAN_TIME_S, SHARED_TIME_S)
     assert entry["wilcoxon"]["statistic"] == pytest.approx(float(expected.statistic))
     assert entry["wilcoxon"]["p"] == pytest.approx(float(expected.pvalue))
-    expected_shapiro = stats.shapiro(SHARED_TIME_S - HUMAN_TIME_S)
+    expected_shapiro = stats.shapiro(HUMAN_TIME_S - SHARED_TIME_S)
     assert entry["shapiro_p"] == pytest.approx(float(expected_shapiro.pvalue))
 
 
@@ -290,3 +297,80 @@ def test_results_table_copes_with_null_statistics() -> None:
     text = results_table(analyze(runs, objects=OBJECTS))
     assert "Grasp time (s)" in text
     assert "nan" not in text.lower()
+
+
+def _study_with_shift(rng: np.random.Generator, shift_s: float, n: int = 8) -> dict[str, Any]:
+    """A Human vs Shared study whose Shared grasp time is ``shift_s`` shorter on average."""
+    runs = []
+    for i in range(n):
+        human_s = 20.0 + rng.normal(0.0, 2.0)
+        shared_s = human_s - shift_s + rng.normal(0.0, 1.0)
+        runs.append(summary(f"P{i:02d}", "human", human_s))
+        runs.append(summary(f"P{i:02d}", "shared", shared_s))
+    return analyze(runs, objects=OBJECTS)
+
+
+def test_replications_list_each_study_and_count_power_by_direction() -> None:
+    rng = np.random.default_rng(4)
+    studies_ = [_study_with_shift(rng, 3.0) for _ in range(5)]
+    # One replication where Human is clearly faster: it counts toward the other direction.
+    studies_.append(_study_with_shift(rng, -3.0))
+    reps = summarize_replications(studies_)
+    assert reps["k"] == 6 and reps["diff"] == "human - shared"
+    entry = reps["metrics"]["grasp_time_s"]
+    assert entry["p"] == [s["metrics"]["grasp_time_s"]["p"] for s in studies_]
+    assert entry["dz"] == [s["metrics"]["grasp_time_s"]["dz"] for s in studies_]
+    # A 3 s gain with 1 s noise and 8 pairs is found every time; lower time is better.
+    assert entry["power_shared_better"] == pytest.approx(5 / 6)
+    assert entry["power_human_better"] == pytest.approx(1 / 6)
+    assert entry["rejection_rate"] == pytest.approx(1.0)
+    assert all(d > 0 for d in entry["mean_diff"][:5]) and entry["mean_diff"][5] < 0
+    # Success rises as time rises in these synthetic runs, and higher success is better: the
+    # same replications favour Human on success.
+    assert reps["metrics"]["success"]["power_human_better"] == pytest.approx(5 / 6)
+    validate({**studies_[0], "replications": reps})
+
+
+def test_replications_of_a_null_effect_rarely_reject() -> None:
+    rng = np.random.default_rng(11)
+    reps = summarize_replications([_study_with_shift(rng, 0.0) for _ in range(200)])
+    # The paired t-test's size on normal data is 5 %; 200 draws put it within ±4 % nearly always.
+    assert 0.01 <= reps["metrics"]["grasp_time_s"]["rejection_rate"] <= 0.09
+    assert abs(reps["metrics"]["grasp_time_s"]["dz_mean"]) < 0.1
+
+
+def test_replications_with_undefined_statistics_count_as_not_significant() -> None:
+    runs = [summary(f"P{i}", c, 10.0 + i) for i in range(4) for c in ("human", "shared")]
+    reps = summarize_replications([analyze(runs, objects=OBJECTS)] * 3)
+    entry = reps["metrics"]["grasp_time_s"]
+    assert entry["p"] == [None, None, None]
+    assert entry["power_shared_better"] == 0.0 and entry["power_human_better"] == 0.0
+    assert entry["n_for_80_power"] is None
+    json.dumps(reps, allow_nan=False)
+
+
+def test_replications_table_names_the_sign_and_both_directions() -> None:
+    rng = np.random.default_rng(5)
+    results = _study_with_shift(rng, 3.0)
+    results["replications"] = summarize_replications([results, _study_with_shift(rng, 3.0)])
+    text = replications_table(results)
+    assert "human - shared" in text
+    assert "power shared better" in text and "power human better" in text
+    assert "Input time (s)" in text
+
+
+def test_replications_must_compare_the_same_arms() -> None:
+    a = analyze(known_runs(), objects=OBJECTS)
+    b = analyze(
+        [
+            RunSummary(r.participant, "human_b" if r.condition == "shared" else "human_a",
+                       r.success, r.grasp_time_s, r.grasp_distance_m, r.input_time_s,
+                       r.per_object)
+            for r in known_runs()
+        ],
+        objects=OBJECTS,
+        conditions=("human_a", "human_b"),
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="same two conditions"):
+        summarize_replications([a, b])
+    validate(b)

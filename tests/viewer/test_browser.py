@@ -1,18 +1,24 @@
-"""The live 3D view rendered in headless Chromium: the arm and objects are drawn and move."""
+"""The console's 3D view in headless Chromium (SwiftShader): through the server's port, the arm
+and gripper in view at 1280×800 and nothing of the page or of viser's panel over the gripper."""
 
 from __future__ import annotations
 
+import io
+import math
 import os
 import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from server.config import Settings
 from server.context import ServerContext
-from tests.viewer.conftest import REPO_ROOT
+from server.viewer.process import ViewerProcess
+from tests.conftest import CHROMIUM
+from tests.viewer.conftest import REPO_ROOT, server_with_view
 
-CHROMIUM = "/usr/bin/chromium"
 LAUNCH_ARGS = [
     "--headless=new",
     "--no-sandbox",
@@ -23,10 +29,11 @@ LAUNCH_ARGS = [
     "--disable-component-update",
     "--no-first-run",
 ]
+ADMIN = "viewer-browser-admin-token"
 
 pytestmark = [
     pytest.mark.browser,
-    pytest.mark.timeout(180),
+    pytest.mark.timeout(300),
     pytest.mark.skipif(
         not os.path.exists(CHROMIUM),
         reason=f"{CHROMIUM} is not installed (apt-get install chromium)",
@@ -35,49 +42,180 @@ pytestmark = [
 
 
 def _pixels(png: bytes) -> np.ndarray:
-    import io
-
     from PIL import Image
 
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
 
 
-def test_live_view_draws_the_arm_and_objects_and_follows_the_arm(
-    live_context: tuple[ServerContext, Settings],
-) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
-    pytest.importorskip("PIL")
-    from server.viewer import start_viewer
+def project(point_m: np.ndarray, camera: dict[str, Any], width_px: float,
+            height_px: float) -> tuple[float, float]:  # fmt: skip
+    """Where a base-frame point appears in a viewport: viser's perspective camera (+z up,
+    vertical field of view ``fov_rad``), pixels from the viewport's top left."""
+    position = np.array(camera["position"])
+    forward = np.array(camera["look_at"]) - position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    d = np.asarray(point_m) - position
+    depth = float(d @ forward)
+    assert depth > 0, "the point is behind the camera"
+    half = math.tan(0.5 * float(camera["fov_rad"]))
+    ndc_x = float(d @ right) / (depth * half * width_px / height_px)
+    ndc_y = float(d @ up) / (depth * half)
+    return (ndc_x + 1.0) * 0.5 * width_px, (1.0 - ndc_y) * 0.5 * height_px
 
-    ctx, settings = live_context
-    url = start_viewer(ctx, settings)
-    assert url == f"http://127.0.0.1:{ctx.viewer.server.get_port()}"
+
+@pytest.fixture
+def console_server(tmp_path: Path) -> Iterator[tuple[ServerContext, str, str, Any]]:
+    with server_with_view(tmp_path, ADMIN, "browser") as served:
+        yield served.ctx, served.base_url, served.run["operator_token"], served.app
+
+
+def test_the_consoles_3d_view_shows_the_gripper_uncovered_at_1280x800(
+    console_server: tuple[ServerContext, str, str, Any], playwright_driver: Any
+) -> None:
+    pytest.importorskip("PIL")
+    ctx, base_url, operator_token, app = console_server
+    viewer = ctx.viewer
+    assert isinstance(viewer, ViewerProcess)
     artifacts = REPO_ROOT / "artifacts"
     artifacts.mkdir(exist_ok=True)
-    with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1100, "height": 750})
-            page.goto(url)
-            page.wait_for_selector("canvas", timeout=60_000)
-            # Let the client receive the scene and render a few frames in software GL.
-            time.sleep(6.0)
-            first_png = page.screenshot(path=str(artifacts / "viewer_live_1.png"))
-            first = _pixels(first_png)
-            assert first.std() > 10.0, "the 3D view rendered a blank page"
-            assert ctx.viewer.frames > 0 and ctx.viewer.errors == 0
+    # WebGL in software: its own Chromium from the session's Playwright driver.
+    browser = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(f"{base_url}/console?token={operator_token}")
+        frame_el = page.wait_for_selector("#viewer:not(.hidden)", timeout=60_000)
+        assert frame_el is not None
+        src = frame_el.get_attribute("src") or ""
+        # From the view's own origin (this host, the server's second port), and the token is
+        # not in the frame's address.
+        view_origin = f"http://127.0.0.1:{app.state.view_port}"
+        assert src.startswith(f"{view_origin}/viewer/enter/") and operator_token not in src
+        frame = frame_el.content_frame()
+        assert frame is not None
+        frame.wait_for_selector("canvas", timeout=90_000)
 
-            # Swing the arm about its base and close the fingers, on the loop thread.
-            def move() -> None:
-                sim = ctx.loop.station.backend.sim  # type: ignore[attr-defined]
-                sim.q[0] += 0.9
-                sim.q[3] += 0.5
-                sim.width_m = 0.01
+        # The operator's client is connected and its camera follows the gripper.
+        deadline = time.monotonic() + 90.0
+        client = None
+        while time.monotonic() < deadline:
+            status = viewer.status()
+            ops = [c for c in status["clients"] if c["role"] == "operator"]
+            if ops and status["live_tcp_m"] is not None:
+                client = ops[0]
+                if np.linalg.norm(np.array(client["camera"]["look_at"])
+                                  - np.array([0.45, -0.1, 0.15])) > 1e-3:  # fmt: skip
+                    break
+            time.sleep(0.5)
+        assert client is not None, "no operator client reached the viewer"
+        assert client["controls"] == [], "the operator was given replay controls"
+        time.sleep(8.0)  # software GL: let the scene arrive and a few frames render
+        status = viewer.status()
+        client = next(c for c in status["clients"] if c["role"] == "operator")
+        tcp = np.array(status["live_tcp_m"])
+        box = frame_el.bounding_box()
+        assert box is not None
+        u, v = project(tcp, client["camera"], box["width"], box["height"])
+        assert 0.1 * box["width"] < u < 0.9 * box["width"], (u, box)
+        assert 0.1 * box["height"] < v < 0.9 * box["height"], (v, box)
 
-            ctx.loop.call(move)
-            time.sleep(4.0)
-            second = _pixels(page.screenshot(path=str(artifacts / "viewer_live_2.png")))
-            changed = np.abs(second - first).max(axis=2) > 30.0
-            assert changed.mean() > 0.005, "the view did not change when the arm moved"
-        finally:
-            browser.close()
+        # Nothing covers the gripper: not the console's own elements, not viser's panel.
+        top = page.evaluate("([x, y]) => document.elementFromPoint(x, y)?.id",
+                            [box["x"] + u, box["y"] + v])  # fmt: skip
+        assert top == "viewer", f"the console covers the gripper with #{top}"
+        inner = frame.evaluate("([x, y]) => document.elementFromPoint(x, y)?.tagName",
+                               [u, v])  # fmt: skip
+        assert inner == "CANVAS", f"viser's page covers the gripper with a {inner}"
+
+        first_png = page.screenshot(path=str(artifacts / "console_viewer_1280x800.png"))
+        first = _pixels(first_png)
+        assert first.std() > 10.0, "the console rendered a blank page"
+
+        # The gripper is really drawn there: full vacuum on the pads turns them from grey to
+        # blue (the controller holds the setpoint, the simulated regulator follows it).
+        def vacuum() -> None:
+            from riso_control.physics import PadParams
+
+            controller = ctx.loop.station.controller
+            controller.pressure_setpoint_psi = PadParams().pressure_min_psi
+
+        ctx.loop.call(vacuum)
+        time.sleep(8.0)
+        second = _pixels(page.screenshot())
+        x0, y0 = int(box["x"] + u), int(box["y"] + v)
+        r = 70
+        region = (slice(max(y0 - r, 0), y0 + r), slice(max(x0 - r, 0), x0 + r))
+        changed = np.abs(second[region] - first[region]).max(axis=2) > 30.0
+        assert changed.mean() > 0.005, "the gripper's pads did not change colour"
+
+        # The console's Top-down toggle turns this operator's camera to look straight down.
+        page.click("#view-top")
+        deadline = time.monotonic() + 30.0
+        down = 0.0
+        while time.monotonic() < deadline:
+            cam = next(c for c in viewer.status()["clients"]
+                       if c["role"] == "operator")["camera"]  # fmt: skip
+            forward = np.array(cam["look_at"]) - np.array(cam["position"])
+            down = float(-forward[2] / np.linalg.norm(forward))
+            if down > 0.99:
+                break
+            time.sleep(0.3)
+        pressed = page.get_attribute("#view-top", "aria-pressed")
+        assert down > 0.99, f"the camera did not turn top-down ({down:.3f}, {pressed})"
+        page.screenshot(path=str(artifacts / "console_viewer_1280x800_top.png"))
+    finally:
+        browser.close()
+
+
+def test_the_dashboard_opens_the_3d_view_with_replay_for_the_experimenter(
+    console_server: tuple[ServerContext, str, str, Any], playwright_driver: Any
+) -> None:
+    ctx, base_url, _, app = console_server
+    viewer = ctx.viewer
+    assert isinstance(viewer, ViewerProcess)
+    browser = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(f"{base_url}/dashboard")
+        page.get_by_label("Admin token").fill(ADMIN)
+        page.get_by_role("button", name="Sign in").click()
+        page.get_by_role("button", name="Show 3D view").click()
+
+        frame_el = page.wait_for_selector("#dash-viewer", state="visible", timeout=60_000)
+        assert frame_el is not None
+        src = frame_el.get_attribute("src") or ""
+        # From the view's own origin, and the admin token is not in the frame's address.
+        assert src.startswith(f"http://127.0.0.1:{app.state.view_port}/viewer/enter/")
+        assert ADMIN not in src
+        frame = frame_el.content_frame()
+        assert frame is not None
+        frame.wait_for_selector("canvas", timeout=90_000)
+
+        # The viewer knows this browser as the admin and gave it the replay controls; its
+        # panel shows the Replay folder.
+        deadline = time.monotonic() + 90.0
+        admins: list[dict[str, Any]] = []
+        while time.monotonic() < deadline:
+            admins = [c for c in viewer.status()["clients"] if c["role"] == "admin"]
+            if admins and admins[0]["controls"]:
+                break
+            time.sleep(0.5)
+        assert admins, "the dashboard's view never reached the viewer"
+        assert {"runs", "play", "time"} <= set(admins[0]["controls"]), admins[0]
+        frame.get_by_text("Replay", exact=True).first.wait_for(timeout=60_000)
+        time.sleep(6.0)  # software GL: let the panel and a few frames draw for the screenshot
+        page.screenshot(path=str(REPO_ROOT / "artifacts" / "dashboard_viewer_1280x800.png"))
+
+        # Hiding the view unloads it: its client leaves the viewer (no rendering left behind).
+        page.get_by_role("button", name="Hide 3D view").click()
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            if not any(c["role"] == "admin" for c in viewer.status()["clients"]):
+                break
+            time.sleep(0.3)
+        assert not any(c["role"] == "admin" for c in viewer.status()["clients"])
+        assert page.locator("#dash-view").is_hidden()
+    finally:
+        browser.close()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from server.viewer import find_panda_urdf, load_panda_urdf
+from server.viewer.meshes import find_panda_urdf, load_panda_urdf
 
 
 def test_panda_urdf_loads_with_meshes() -> None:

@@ -10,20 +10,24 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
+from riso_control.backends.sim import SimBackend
 from riso_control.catalog import by_name
 from riso_control.controller import Controller, TickRecord
 from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
-from riso_control.sim.world import Simulator, random_layout
-from riso_control.station import SimBackend, Station
-from server import models
+from riso_control.scene import random_layout
+from riso_control.sim.world import Simulator
+from riso_control.station import Station
 from server.context import layout_to_json
-from server.db import make_engine, make_session_factory, upgrade_to_head
-from server.recording import DbWorker, RunRecorder
-from server.sample_writer import SampleWriter
-from server.viewer import finished_run_ids, load_recorded_run, make_viewer
-from server.viewer_scene import build_scene
+from server.db import models
+from server.db.engine import make_engine, make_session_factory, upgrade_to_head
+from server.db.sample_writer import SampleWriter
+from server.loop.recording import DbWorker, RunRecorder
+from server.viewer.app import make_viewer
+from server.viewer.replay import finished_run_ids, load_recorded_run
+from server.viewer.scene import build_scene
 from studies.protocol import load_protocol
 from tests.viewer.conftest import free_port
+from tests.viewer.viser_wire import fake_tab
 
 N_TICKS = 300
 
@@ -106,6 +110,13 @@ def test_replay_states_match_the_recorded_ticks(tmp_path: Path) -> None:
         np.testing.assert_allclose(state.belief, rec.belief, atol=1e-6)
         assert state.alpha == pytest.approx(rec.alpha)
         assert state.gripper_width_m == pytest.approx(rec.gripper_width_m, abs=1e-6)
+        # The same record type as the live tick, with what the sample stored.
+        assert type(state) is type(rec) and state.mode == rec.mode == "shared"
+        np.testing.assert_allclose(state.ee_m, rec.ee_m, atol=1e-9)
+        np.testing.assert_allclose(state.grasp_pos_m, rec.grasp_pos_m, atol=1e-5)
+        assert state.pressure_psi == rec.pressure_psi
+        assert state.pressure_setpoint_psi == rec.pressure_setpoint_psi
+        assert (state.input_active, state.over_table) == (rec.input_active, rec.over_table)
     # Before any event the belief's rows are exactly the live objects, in the same order.
     assert run.state_at(100).objects == records[100].objects
     # The replay draws the same scene the live view drew for that tick (float32 aside).
@@ -129,42 +140,41 @@ def test_replay_states_match_the_recorded_ticks(tmp_path: Path) -> None:
     assert first not in run.state_at(200).objects
 
 
-def test_viewer_replays_through_its_request_queue(tmp_path: Path) -> None:
+def test_a_clients_replay_runs_through_the_writers_request_queue(tmp_path: Path) -> None:
     sessions, run_id, records, info = _record_run(tmp_path)
     catalog = by_name(info["specs"])  # type: ignore[arg-type]
     viewer = make_viewer(lambda: None, port=free_port(), catalog=catalog, sessions=sessions,
-                         use_meshes=False)  # fmt: skip
+                         secret=None, use_meshes=False)  # fmt: skip
+    port = viewer.server.get_port()
     try:
-        viewer.request("load", str(run_id))
-        deadline = time.monotonic() + 10.0
-        while viewer._replay is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert viewer._replay is not None
-        viewer.request("seek", records[120].t_s - records[0].t_s)
-        time.sleep(0.3)
-        state, _, status = viewer.current()
-        assert state is not None
-        np.testing.assert_allclose(state.q_rad, records[120].q_rad, atol=1e-5)
-        assert f"run {run_id}" in status
-        viewer.request("speed", "4")
-        viewer.request("play", True)
-        time.sleep(0.5)
-        played = viewer._replay.index
-        assert played > 120 + 100  # ≥ 0.5 s × 4 of the 0.01 s ticks
-        viewer.request("trial", "0")
-        viewer.request("play", False)
-        time.sleep(0.3)
-        assert viewer._replay.index == run_trial_start(viewer)
-        assert viewer.errors == 0
-        viewer.request("live")
-        time.sleep(0.3)
-        assert viewer._replay is None
+        with fake_tab(f"ws://127.0.0.1:{port}"):
+            deadline = time.monotonic() + 20.0
+            while not viewer._clients and time.monotonic() < deadline:
+                time.sleep(0.05)
+            ((cid, view),) = viewer._clients.items()
+            assert view.is_admin
+            viewer.request("load", cid, str(run_id))
+            deadline = time.monotonic() + 10.0
+            while view.replay is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert view.replay is not None
+            viewer.request("seek", cid, records[120].t_s - records[0].t_s)
+            time.sleep(0.3)
+            state = view.replay.run.state_at(view.replay.index)
+            np.testing.assert_allclose(state.q_rad, records[120].q_rad, atol=1e-5)
+            assert f"run {run_id}" in str(view.sent.get(f"{id(view.status)}.content"))
+            viewer.request("speed", cid, "4")
+            viewer.request("play", cid, True)
+            time.sleep(0.5)
+            assert view.replay.index > 120 + 100  # ≥ 0.5 s × 4 of the 0.01 s ticks
+            viewer.request("play", cid, False)
+            viewer.request("trial", cid, "0")
+            time.sleep(0.3)
+            start = view.replay.run.trial_start_index(0)
+            assert start is not None and view.replay.index == start
+            assert viewer.errors == 0
+            viewer.request("live", cid)
+            time.sleep(0.3)
+            assert view.replay is None and view.replay_nodes is None
     finally:
         viewer.stop()
-
-
-def run_trial_start(viewer: object) -> int:
-    replay = viewer._replay  # type: ignore[attr-defined]
-    start = replay.run.trial_start_index(0)
-    assert start is not None
-    return int(start)

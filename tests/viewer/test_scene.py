@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -9,21 +10,30 @@ import pytest
 
 from riso_control import kinematics
 from riso_control.catalog import by_name, load_catalog
-from riso_control.controller import GRASP_NAMES
+from riso_control.controller import SHARED_VARIANTS, ControllerConfig, TickRecord
+from riso_control.input_mapping import GamepadSnapshot
 from riso_control.records import ObjectView
-from server.viewer_scene import (
-    GRIP_BLUE,
-    PAD_NEUTRAL,
-    RELEASE_ORANGE,
+from server.db.sample_writer import SampleRow
+from server.viewer.replay import (
     PlacedObject,
     RecordedEvent,
     RecordedRun,
     RecordedTrial,
     ReplayClock,
-    ReplayState,
+)
+from server.viewer.scene import (
+    GRIP_BLUE,
+    PAD_NEUTRAL,
+    RELEASE_ORANGE,
+    ObjectShape,
+    SceneConfig,
     build_scene,
+    choose_labels,
+    matrix_from_quat,
+    operator_camera,
     pad_color,
     quat_from_matrix,
+    quat_yaw,
     quat_z_to,
     static_scene,
 )
@@ -43,22 +53,18 @@ def _rotate(wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _state(**changes: object) -> ReplayState:
+def _state(**changes: object) -> TickRecord:
     belief = np.array([[0.5, 0.1, 0.1], [0.1, 0.05, 0.05], [0.02, 0.04, 0.04]])
-    base = ReplayState(
-        t_s=0.0,
-        q_rad=kinematics.Q_HOME_RAD.copy(),
+    base = replace(
+        TickRecord.empty(gripper_width_m=0.05),
         a_h=np.array([0.05, -0.02, 0.0]),
         a_r=np.array([0.0, 0.03, -0.01]),
         a=np.array([0.025, 0.005, -0.005]),
         alpha=0.5,
         belief=belief / belief.sum(),
         objects=NAMES,
-        grasps=GRASP_NAMES,
         force_n=12.0,
         pressure_psi=-6.5,
-        gripper_width_m=0.05,
-        trial_index=None,
     )
     return replace(base, **changes)  # type: ignore[arg-type]
 
@@ -170,14 +176,24 @@ def test_alignment_line_from_top_grasp_frame_to_its_target() -> None:
     tcp = kinematics.tcp_pose(state.q_rad)
     np.testing.assert_allclose(line.start_m, tcp[:3, 3])
     np.testing.assert_allclose(line.end_m[:2], views[0].centre_m[:2])
-    # A soft grasp as the top hypothesis: the line starts at that pad and ends above the top.
+    # A soft grasp as the top hypothesis: the line starts at that pad and ends where the
+    # controller aims it, on the top face (contact) by default, 1 cm above it for a view set up
+    # for the conservative variant's hover.
     belief = np.full((3, 3), 0.01)
     belief[1, 2] = 0.92
     line = build_scene(_state(belief=belief), views, CATALOG).alignment
     assert line is not None and line.grasp == "soft_2"
     frames = kinematics.grasp_frame_positions(tcp, 0.05)
     np.testing.assert_allclose(line.start_m, frames[2])
-    assert line.end_m[2] == pytest.approx(views[1].height_m + 0.01)
+    assert ControllerConfig().pad_hover_m == 0.0
+    assert line.end_m[2] == pytest.approx(views[1].height_m)
+    hover = SHARED_VARIANTS["conservative"]["pad_hover_m"]
+    assert isinstance(hover, float)
+    hovering = build_scene(
+        _state(belief=belief), views, CATALOG, SceneConfig(pad_hover_m=hover)
+    ).alignment
+    assert hovering is not None
+    assert hovering.end_m[2] == pytest.approx(views[1].height_m + hover)
 
 
 def test_no_objects_no_alignment_and_empty_table() -> None:
@@ -226,6 +242,93 @@ def test_quaternions() -> None:
                                [0, 0, -1], atol=1e-9)  # fmt: skip
 
 
+# --- the hand-written maths the scipy versions replaced, kept as the reference ----------------
+def _old_quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    out = np.array(q)
+    if out[0] < 0.0:
+        out = -out
+    return out / np.linalg.norm(out)
+
+
+def _old_quat_z_to(direction: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(direction))
+    if n < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    d = direction / n
+    w = 1.0 + d[2]
+    if w < 1e-9:
+        return np.array([0.0, 1.0, 0.0, 0.0])
+    q = np.array([w, -d[1], d[0], 0.0])
+    return q / np.linalg.norm(q)
+
+
+def _old_quat_yaw(yaw_rad: float) -> np.ndarray:
+    return np.array([math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad)])
+
+
+def _old_matrix(wxyz: np.ndarray) -> np.ndarray:
+    w, x, y, z = wxyz
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def _rotations() -> list[np.ndarray]:
+    """Random rotations (seeded), the arm's own frames, and the half turns (w = 0)."""
+    rng = np.random.default_rng(14)
+    out = []
+    for _ in range(500):
+        q = rng.normal(size=4)
+        out.append(_old_matrix(q / np.linalg.norm(q)))
+    for q_rad in (kinematics.Q_HOME_RAD, rng.uniform(-2.0, 2.0, size=7)):
+        out.extend(kinematics.frames(np.asarray(q_rad))[:, :3, :3])
+    out += [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]),
+            np.eye(3)]  # fmt: skip
+    return out
+
+
+def test_quat_from_matrix_matches_the_hand_written_one_within_1e_12() -> None:
+    for r in _rotations():
+        np.testing.assert_allclose(quat_from_matrix(r), _old_quat_from_matrix(r), atol=1e-12)
+        assert quat_from_matrix(r)[0] >= 0.0
+
+
+def test_matrix_from_quat_matches_the_hand_written_one_within_1e_12() -> None:
+    for r in _rotations():
+        q = _old_quat_from_matrix(r)
+        np.testing.assert_allclose(matrix_from_quat(q), _old_matrix(q), atol=1e-12)
+
+
+def test_quat_z_to_matches_the_hand_written_one_within_1e_12() -> None:
+    rng = np.random.default_rng(11)
+    directions = [*rng.normal(size=(500, 3)), *(0.3 * rng.normal(size=(100, 3)))]
+    directions += [np.array(v, dtype=float) for v in
+                   ([0, 0, 1], [0, 0, -2], [1, 0, 0], [0, -1, 0], [0, 0, 0], [1e-6, 0, -1],
+                    [0.0, 1e-3, 1.0])]  # fmt: skip
+    for d in directions:
+        np.testing.assert_allclose(quat_z_to(d), _old_quat_z_to(d), atol=1e-12, err_msg=str(d))
+
+
+def test_quat_yaw_matches_the_hand_written_one_within_1e_12() -> None:
+    for yaw in np.linspace(-2.0 * math.pi, 2.0 * math.pi, 1441):
+        np.testing.assert_allclose(quat_yaw(float(yaw)), _old_quat_yaw(float(yaw)), atol=1e-12)
+
+
 def test_static_scene_table_and_bin() -> None:
     static = static_scene()
     assert static.table.centre_m[2] < 0.0
@@ -239,19 +342,18 @@ def _recorded() -> RecordedRun:
     q[:, 0] = np.linspace(0.0, 0.5, n)
     name = NAMES[0]
     spec = CATALOG[name]
+    samples = []
+    for i, t_s in enumerate(t.tolist()):
+        belief = np.full((1, 3), 1 / 3) if t_s < 0.5 else np.zeros((0, 3))
+        record = replace(TickRecord.empty(q_rad=q[i]), alpha=0.5, belief=belief)
+        row = SampleRow.from_tick(
+            record, run_id=1, tick=i, t_s=t_s, loop_dt_s=0.01,
+            trial_index=0 if t_s < 1.2 else 1, snapshot=GamepadSnapshot.neutral(),
+        )  # fmt: skip
+        samples.append(row)
     return RecordedRun(
         run_id=1,
-        t_s=t,
-        q_rad=q,
-        a_h=np.zeros((n, 3)),
-        a_r=np.zeros((n, 3)),
-        a=np.zeros((n, 3)),
-        alpha=np.full(n, 0.5),
-        force_n=np.zeros(n),
-        pressure_psi=np.zeros(n),
-        gripper_width_m=np.full(n, 0.08),
-        trial_index=np.where(t < 1.2, 0, 1).astype(np.int64),
-        belief=[np.full((1, 3), 1 / 3) if ti < 0.5 else np.zeros((0, 3)) for ti in t],
+        samples=samples,
         layout=(PlacedObject(name, spec.grasp, 0.5, 0.1, 0.0, spec.height_m),),
         events=(
             RecordedEvent(0.5, "lifted", name, "rigid"),
@@ -268,7 +370,8 @@ def test_recorded_run_objects_follow_events() -> None:
     before, later = run.objects_at(60)[0], run.objects_at(90)[0]
     assert before.status == later.status == "held"
     # Held: moves rigidly with the rigid grasp frame (the TCP).
-    moved = kinematics.tcp_pose(run.q_rad[90])[:3, 3] - kinematics.tcp_pose(run.q_rad[60])[:3, 3]
+    q60, q90 = run.state_at(60).q_rad, run.state_at(90).q_rad
+    moved = kinematics.tcp_pose(q90)[:3, 3] - kinematics.tcp_pose(q60)[:3, 3]
     np.testing.assert_allclose(later.centre_m - before.centre_m, moved, atol=1e-9)
     landed = run.objects_at(150)[0]
     assert landed.status == "in_bin"
@@ -289,3 +392,57 @@ def test_replay_clock_play_seek_and_jump() -> None:
     assert not clock.jump_to_trial(7)
     clock.advance(10.0)
     assert clock.index == 199 and not clock.playing
+
+
+# --- the operator's view: few labels, never overlapping; a camera on the gripper and target ---
+def _shape(name: str, x_m: float, y_m: float, p: float, status: str = "table") -> ObjectShape:
+    centre = np.array([x_m, y_m, 0.05])
+    return ObjectShape(name=name, shape="box", centre_m=centre, size_m=(0.05, 0.05, 0.1),
+                       wxyz=np.array([1.0, 0.0, 0.0, 0.0]), color=(0, 0, 0), probability=p,
+                       label=name, label_position_m=centre + np.array([0.0, 0.0, 0.07]),
+                       status=status, visible=True)  # fmt: skip
+
+
+def test_only_the_few_most_likely_objects_are_labelled_and_labels_never_overlap() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(1, 25))
+        p = rng.dirichlet(np.ones(n))
+        objects = [_shape(f"o{i}", float(rng.uniform(0.3, 0.8)), float(rng.uniform(-0.3, 0.3)),
+                          float(p[i])) for i in range(n)]  # fmt: skip
+        chosen = [o for o in choose_labels(objects, 3, 0.12) if o.show_label]
+        assert 1 <= len(chosen) <= 3
+        # The most likely object is always named (nothing was chosen before it).
+        assert max(objects, key=lambda o: o.probability).name in {o.name for o in chosen}
+        for a in chosen:
+            for b in chosen:
+                if a is not b:
+                    assert np.linalg.norm(a.label_position_m[:2] - b.label_position_m[:2]) >= 0.12
+
+
+def test_a_label_shown_keeps_its_place_on_a_near_tie_and_a_held_object_is_always_named() -> None:
+    objects = [_shape("a", 0.4, 0.0, 0.301), _shape("b", 0.6, 0.0, 0.300),
+               _shape("c", 0.4, 0.3, 0.2)]  # fmt: skip
+    fresh = {o.name for o in choose_labels(objects, 1) if o.show_label}
+    kept = {o.name for o in choose_labels(objects, 1, keep=frozenset({"b"})) if o.show_label}
+    assert fresh == {"a"} and kept == {"b"}
+    held = [*objects, _shape("h", 0.5, 0.1, 0.0, status="held")]
+    assert "h" in {o.name for o in choose_labels(held, 1) if o.show_label}
+
+
+def test_the_operator_camera_frames_the_gripper_and_its_target() -> None:
+    fov_half_rad = np.deg2rad(25.0)
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        tcp = rng.uniform([0.2, -0.4, 0.05], [0.8, 0.4, 0.6])
+        target = rng.uniform([0.3, -0.3, 0.0], [0.8, 0.3, 0.1])
+        for top in (False, True):
+            pose = operator_camera(tcp, target, top_down=top)
+            forward = pose.look_at_m - pose.position_m
+            forward /= np.linalg.norm(forward)
+            for point in (tcp, target):
+                ray = point - pose.position_m
+                angle = np.arccos(np.clip(ray @ forward / np.linalg.norm(ray), -1.0, 1.0))
+                assert angle < fov_half_rad, (tcp, target, top)
+            if top:
+                assert forward[2] < -0.99  # looking straight down

@@ -7,7 +7,6 @@ Chromium is Debian's own binary: nothing is downloaded at test time.
 
 from __future__ import annotations
 
-import shutil
 import socket
 import threading
 import time
@@ -21,18 +20,13 @@ import pytest
 import uvicorn
 
 from server.app import create_app
+from server.bench.console import CHROMIUM_ARGS as BENCH_CHROMIUM_ARGS
 from server.config import Settings
 from server.context import build_context
+from tests.conftest import CHROMIUM
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless=new",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--no-first-run",
-]
+#: The flags `riso bench --only console` launches the same browser with.
+CHROMIUM_ARGS = list(BENCH_CHROMIUM_ARGS)
 ADMIN_TOKEN = "web-test-admin-token"
 #: Screenshots are kept at the repository root for people (and CI) to look at.
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
@@ -45,18 +39,32 @@ class LiveServer:
     base_url: str
     admin_token: str
     api: httpx.Client
+    #: The server's context, for figures only the server knows (frames the loop received).
+    ctx: Any = None
 
-    def new_run(self, *, name: str = "console test") -> dict[str, Any]:
-        """A fresh study, one participant and its first run (status ``ready``, with its token)."""
+    def new_run(
+        self, *, name: str = "console test", condition: str | None = None
+    ) -> dict[str, Any]:
+        """A fresh study, a participant and its first run (status ``ready``, with its token).
+
+        Args:
+            name: the study's name.
+            condition: the run's condition; by default the first participant's first one. The
+                roster alternates which condition comes first, so a second participant is
+                added when the first starts with the other.
+        """
         study = self.api.post("/api/studies", json={"name": name, "protocol": "riso-2023"})
         study.raise_for_status()
-        part = self.api.post(
-            f"/api/studies/{study.json()['id']}/participants", json={"code": "P01"}
-        )
-        part.raise_for_status()
-        condition = part.json()["next_condition"]
+        for code in ("P01", "P02"):
+            part = self.api.post(
+                f"/api/studies/{study.json()['id']}/participants", json={"code": code}
+            )
+            part.raise_for_status()
+            if condition is None or part.json()["next_condition"] == condition:
+                break
         run = self.api.post(
-            f"/api/participants/{part.json()['id']}/runs", json={"condition": condition}
+            f"/api/participants/{part.json()['id']}/runs",
+            json={"condition": part.json()["next_condition"]},
         )
         run.raise_for_status()
         return dict(run.json())
@@ -97,7 +105,7 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=120.0
     )
     try:
-        yield LiveServer(base_url, ADMIN_TOKEN, api)
+        yield LiveServer(base_url, ADMIN_TOKEN, api, ctx)
     finally:
         api.close()
         server.should_exit = True
@@ -106,16 +114,12 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
 
 
 @pytest.fixture(scope="session")
-def browser() -> Iterator[Any]:
-    if shutil.which(CHROMIUM) is None and not Path(CHROMIUM).exists():
-        pytest.skip(f"Debian's chromium is not installed at {CHROMIUM} (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-    with sync_api.sync_playwright() as pw:
-        instance = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            yield instance
-        finally:
-            instance.close()
+def browser(playwright_driver: Any) -> Iterator[Any]:
+    instance = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    try:
+        yield instance
+    finally:
+        instance.close()
 
 
 @pytest.fixture

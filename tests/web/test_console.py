@@ -73,9 +73,17 @@ def test_gamepad_left_stick_forward_moves_the_arm_forward(
     page.screenshot(path=str(artifacts_dir / "console.png"))
 
 
-def test_keyboard_w_moves_the_arm_forward(
-    page: Any, live_server: LiveServer, run: dict[str, Any]
-) -> None:
+def test_keyboard_w_moves_the_arm_forward(page: Any, live_server: LiveServer) -> None:
+    # Human condition: in Shared mode the robot assists on its own with no key held.
+    run = live_server.new_run(condition="human")
+    try:
+        _keyboard_drives(page, live_server, run)
+    finally:
+        if live_server.api.get(f"/api/runs/{run['id']}").json()["status"] == "running":
+            live_server.finish(run["id"])
+
+
+def _keyboard_drives(page: Any, live_server: LiveServer, run: dict[str, Any]) -> None:
     _open_console(page, live_server, run)
     # The page settles on its input source after its first animation frames.
     page.wait_for_function(
@@ -127,3 +135,67 @@ def test_hidden_tab_stops_sending(page: Any, live_server: LiveServer, run: dict[
     time.sleep(0.4)
     stopped, later = _x_after(page, 0.7)
     assert abs(later - stopped) < 0.002, f"x kept changing with the tab hidden: {stopped} → {later}"
+
+
+def _expected_map(scene: Any) -> dict[str, Any]:
+    """Where the console must draw a scene: its viewBox and the table's and bin's rectangles
+    (one unit a centimetre, x forward drawn up, y left drawn left, a 5 cm margin, the arm's
+    base at the origin inside the map)."""
+    areas = (scene.table, scene.bin)
+    x_min = min(0.0, *(a.x_min for a in areas))
+    x_max = max(a.x_max for a in areas) + 0.05
+    y_min = min(a.y_min for a in areas) - 0.05
+    y_max = max(0.0, *(a.y_max for a in areas)) + 0.05
+
+    def rect(a: Any) -> tuple[float, float, float, float]:
+        return ((y_max - a.y_max) * 100, (x_max - a.x_max) * 100,
+                (a.y_max - a.y_min) * 100, (a.x_max - a.x_min) * 100)  # fmt: skip
+
+    return {"view": ((y_max - y_min) * 100, (x_max - x_min) * 100),
+            "table": rect(scene.table), "bin": rect(scene.bin)}  # fmt: skip
+
+
+def _drawn_map(page: Any) -> dict[str, Any]:
+    page.wait_for_selector("#map rect.bin", state="attached")
+    drawn = page.evaluate(
+        """() => {
+        const r = (cls) => { const e = document.querySelector(`#map rect.${cls}`);
+          return ["x", "y", "width", "height"].map((k) => Number(e.getAttribute(k))); };
+        const v = document.getElementById("map").getAttribute("viewBox").split(" ").map(Number);
+        return {view: [v[2], v[3]], table: r("table"), bin: r("bin")};
+    }"""
+    )
+    return {key: tuple(value) for key, value in drawn.items()}
+
+
+def _assert_drawn(drawn: dict[str, Any], expected: dict[str, Any]) -> None:
+    # The viewBox is written with two decimals (centimetres): 0.01 is its resolution.
+    for key, value in expected.items():
+        assert drawn[key] == pytest.approx(value, abs=0.011), (key, drawn, expected)
+
+
+def test_the_map_draws_the_scene_the_server_sends(
+    page: Any, live_server: LiveServer, run: dict[str, Any]
+) -> None:
+    from riso_control.scene import Box2, SceneGeometry
+
+    ctx = live_server.ctx
+    original = ctx.scene
+    _open_console(page, live_server, run)
+    _assert_drawn(_drawn_map(page), _expected_map(original))
+    # Another station's table: larger, and its bin on the other side. A console that connects
+    # now draws that one, so the console keeps no geometry of its own.
+    moved = SceneGeometry(table=Box2(0.25, 0.95, -0.5, 0.3), bin=Box2(0.35, 0.6, 0.35, 0.55))
+    ctx.scene = moved
+    try:
+        other = page.context.new_page()
+        try:
+            # A second tab of the run (it opens as a viewer): the map is drawn all the same.
+            other.goto(f"{live_server.base_url}/console?token={run['operator_token']}")
+            drawn = _drawn_map(other)
+        finally:
+            other.close()
+    finally:
+        ctx.scene = original
+    _assert_drawn(drawn, _expected_map(moved))
+    assert drawn["bin"] != pytest.approx(_expected_map(original)["bin"], abs=1.0)

@@ -39,7 +39,7 @@ def test_dashboard_runs_a_simulated_study_and_shows_results(
 
     p01 = page.locator('#roster tr[data-code="P01"]')
     p01.get_by_role("button", name="run").click()
-    page.locator("#run-token").filter(has_not_text="shown only").wait_for()
+    page.locator("#run-console").filter(has_text="Open console").wait_for()
     assert page.locator("#run-console").get_attribute("href").startswith("/console?token=")
     # The setup sheet lists every object of the protocol with its coordinates.
     rows = page.locator("#sheet tbody tr")
@@ -71,7 +71,7 @@ def test_dashboard_runs_a_simulated_study_and_shows_results(
         "document.getElementById('fig-metrics').naturalWidth > 0"
         " && document.getElementById('fig-per-object').naturalWidth > 0"
     )
-    assert page.locator("#downloads button").count() == 6
+    assert page.locator("#downloads button").count() == 9
 
     # An override is kept beside the automatic outcome.
     first = page.locator("#trials tbody tr").first
@@ -88,6 +88,54 @@ def test_dashboard_runs_a_simulated_study_and_shows_results(
     header = Path(csv_path).read_text(encoding="utf-8").splitlines()[0]
     assert "trial_id" in header and "failure_reason" in header
 
+    # P02 finishes one condition only: marked partial, left out of the tests, with the reason.
+    p02 = page.locator('#roster tr[data-code="P02"]')
+    p02.get_by_role("button", name="run").click()
+    page.locator("#run-status").filter(has_text="ready").wait_for()
+    _simulate(page)
+    page.get_by_role("button", name="Refresh").click()
+    page.locator("#results-info").filter(has_text="1 partial").wait_for(timeout=30_000)
+    partial = page.locator('#results-partial li[data-participant="P02"]')
+    assert "paired test needs both" in (partial.text_content() or "")
+    # Normality, the rank test and power are on the page, and the sign of t and d_z is named.
+    header = page.locator("#metrics thead").text_content() or ""
+    assert "Shapiro" in header and "Wilcoxon" in header and "80 %" in header
+    assert "−" in header, header
+    assert "positive value means" in (page.locator("#sign-note").text_content() or "")
+    # Nothing overflows the 1280 px page (the wide table scrolls inside its own box).
+    assert page.evaluate("document.documentElement.scrollWidth") <= 1280
+    page.locator("#fig-metrics").evaluate("img => img.decode()")
+    page.locator("#results-panel").screenshot(path=str(artifacts_dir / "dashboard_results.png"))
+
+    # A ready run whose link this browser never saw gets a fresh one from the dashboard.
+    p02.get_by_role("button", name="run").click()
+    page.locator("#run-status").filter(has_text="ready").wait_for()
+    page.evaluate("sessionStorage.removeItem('riso.operatorTokens')")
+    p02.locator("button.chip.ready").click()
+    page.locator("#run-token").filter(has_text="New console link").wait_for()
+    assert "New console link" in (page.locator("#run-token").text_content() or "")
+    page.once("dialog", lambda d: d.accept())
+    page.get_by_role("button", name="New console link").click()
+    page.locator("#run-console").filter(has_text="Open console").wait_for()
+    assert page.locator("#run-console").get_attribute("href").startswith("/console?token=")
+
     page.evaluate("window.scrollTo(0, 0)")
     page.screenshot(path=str(artifacts_dir / "dashboard.png"))
     page.screenshot(path=str(artifacts_dir / "dashboard_full.png"), full_page=True)
+
+
+def test_the_dashboard_says_when_the_3d_view_is_not_running(
+    page: Any, live_server: LiveServer
+) -> None:
+    # This test server runs no viewer process: the panel says so and frames nothing.
+    page.goto(f"{live_server.base_url}/dashboard")
+    page.get_by_label("Admin token").fill(live_server.admin_token)
+    page.get_by_role("button", name="Sign in").click()
+    page.get_by_role("button", name="Show 3D view").click()
+    page.locator("#view-status").filter(has_text="3D view unavailable").wait_for()
+    assert "not running" in (page.locator("#view-status").text_content() or "")
+    assert page.locator("#dash-view").is_hidden()
+    assert page.locator("#dash-viewer").get_attribute("src") is None
+    # The dashboard is origin-keyed, so a view it frames renders in another process.
+    response = page.request.get(f"{live_server.base_url}/dashboard")
+    assert response.headers["origin-agent-cluster"] == "?1"

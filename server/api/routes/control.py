@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from server.api.deps import Admin, Ctx
-from server.schemas import EstopRequest
+from server.api.schemas import EstopRequest
 
 router = APIRouter(prefix="/estop", tags=["safety"], dependencies=[Admin])
 

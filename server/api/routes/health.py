@@ -2,7 +2,7 @@
 
 from fastapi import APIRouter
 
-from server.schemas import Health
+from server.api.schemas import Health
 
 router = APIRouter(tags=["health"])
 

@@ -1,8 +1,19 @@
 """The operator WebSocket (CONTRACTS.md §4): gamepad snapshots in, state out at ≥ 30 Hz.
 
-Only a run's own operator token opens it, and only while that run is ready or running. A frame
-that is malformed gets an ``error`` reply and changes nothing; frames beyond the size and rate
-limits are refused the same way.
+Only a run's own operator token opens it, only while that run is ready or running on this
+station, only from this server's own pages (the ``Origin`` check) and only up to
+``max_sockets_per_run`` sockets per run. A frame that is malformed gets an ``error`` reply and
+changes nothing; frames beyond the size and rate limits are refused the same way.
+
+Each socket has its own console state, and a run has one controlling socket: the first one
+opened; later ones are viewers (state, never control) until they send ``{"type": "takeover"}``,
+and the socket that lost control is told with a ``control`` message. When the controlling socket
+closes, the run's oldest other socket takes control, so closing one tab never freezes another.
+
+Re-issuing a run's console link (``POST /api/runs/{id}/operator-token``) ends every socket
+still open on the old link: the request itself removes their consoles from the loop (so from
+the next tick the old link's input is gone) and wakes each socket, which closes with
+:data:`CLOSE_LINK_REPLACED` and ``this link was replaced``; the console shows that as final.
 """
 
 from __future__ import annotations
@@ -12,16 +23,23 @@ import contextlib
 import json
 import logging
 import time
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
 from riso_control.input_mapping import GamepadSnapshot
-from server import crud
+from server.api.deps import Ctx
+from server.api.schemas import ControlFrame, ControlMessage, GamepadFrame, SceneMessage
+from server.api.state_message import state_message
 from server.context import ServerContext
-from server.schemas import ControlFrame, GamepadFrame
-from server.security import hash_token
-from server.state_message import state_message
+from server.db import crud
+from server.security import (
+    CLOSE_LINK_REPLACED,
+    LINK_REPLACED_REASON,
+    OpenLink,
+    hash_token,
+)
 
 log = logging.getLogger(__name__)
 router = APIRouter()
@@ -31,6 +49,8 @@ MAX_FRAME_BYTES = 4096
 #: More than this many frames in one second is not a gamepad: the excess is refused.
 MAX_FRAMES_PER_S = 240
 CLOSE_UNAUTHORISED = 4401
+CLOSE_FORBIDDEN_ORIGIN = 4403
+CLOSE_TOO_MANY = 4429
 
 
 def _run_for_token(ctx: ServerContext, token: str | None) -> int | None:
@@ -40,7 +60,28 @@ def _run_for_token(ctx: ServerContext, token: str | None) -> int | None:
         run = crud.run_by_token_hash(session, token_hash=hash_token(token))
         if run is None or run.status not in ("ready", "running"):
             return None
+        # Another station's run is driven from that station's server, never from this one.
+        if run.station not in ("", ctx.station):
+            return None
         return run.id
+
+
+def _origin_allowed(websocket: WebSocket, ctx: ServerContext) -> bool:
+    """A browser always sends ``Origin``: it must be this server's own (or a configured one),
+    so that no other web page a participant opens can drive the arm with a leaked token.
+    A client that sends none is not a browser page and still needs the token."""
+    origin = websocket.headers.get("origin")
+    if origin is None:
+        return True
+    origin = origin.rstrip("/")
+    if origin in ctx.settings.extra_origins():
+        return True
+    host = websocket.headers.get("host", "")
+    return bool(host) and urlsplit(origin).netloc.lower() == host.lower()
+
+
+def _control(role: str, reason: str) -> str:
+    return ControlMessage(role=role, reason=reason).model_dump_json()
 
 
 def _error(detail: str) -> str:
@@ -48,16 +89,48 @@ def _error(detail: str) -> str:
 
 
 @router.websocket("/ws/operator")
-async def operator_socket(websocket: WebSocket) -> None:
-    ctx: ServerContext = websocket.app.state.ctx
-    run_id = await asyncio.to_thread(_run_for_token, ctx, websocket.query_params.get("token"))
+async def operator_socket(websocket: WebSocket, ctx: Ctx) -> None:
+    token = websocket.query_params.get("token")
+    if not token or len(token) > 200:
+        await websocket.close(code=CLOSE_UNAUTHORISED, reason="invalid or expired operator token")
+        return
+    # Registered before the token is checked (see server.security.OpenLinks).
+    link = ctx.links.open(hash_token(token))
+    try:
+        await _operator_session(websocket, ctx, token, link)
+    finally:
+        ctx.links.close(link)
+
+
+async def _operator_session(
+    websocket: WebSocket, ctx: ServerContext, token: str, link: OpenLink
+) -> None:
+    run_id = await asyncio.to_thread(_run_for_token, ctx, token)
     if run_id is None:
         await websocket.close(code=CLOSE_UNAUTHORISED, reason="invalid or expired operator token")
         return
-    await websocket.accept()
+    if not _origin_allowed(websocket, ctx):
+        await websocket.close(code=CLOSE_FORBIDDEN_ORIGIN, reason="origin not allowed")
+        return
     loop = ctx.loop
-    loop.set_console(connected=True, visible=True, gamepad=True)
-    sender = asyncio.create_task(_send_states(websocket, ctx, run_id))
+    if loop.sockets_of_run(run_id) >= ctx.settings.max_sockets_per_run:
+        await websocket.close(code=CLOSE_TOO_MANY, reason="too many consoles open for this run")
+        return
+    await websocket.accept()
+    console_id = loop.open_console(run_id)
+    replaced = asyncio.Event()
+    event_loop = asyncio.get_running_loop()
+
+    def wake() -> None:
+        event_loop.call_soon_threadsafe(replaced.set)
+
+    if not ctx.links.attach(link, console_id, wake):
+        # The link was re-issued while this socket opened.
+        loop.close_console(console_id)
+        await websocket.close(code=CLOSE_LINK_REPLACED, reason=LINK_REPLACED_REASON)
+        return
+    sender = asyncio.create_task(_send_states(websocket, ctx, run_id, console_id))
+    closer = asyncio.create_task(_close_when_replaced(websocket, replaced))
     window_start = time.monotonic()
     frames_in_window = 0
     try:
@@ -71,6 +144,8 @@ async def operator_socket(websocket: WebSocket) -> None:
             if now - window_start >= 1.0:
                 window_start, frames_in_window = now, 0
             frames_in_window += 1
+            if link.replaced:
+                continue  # the old link applies nothing more; its socket is closing
             text = message.get("text")
             if not isinstance(text, str):
                 await websocket.send_text(_error("binary frames are not accepted: send JSON text"))
@@ -87,19 +162,26 @@ async def operator_socket(websocket: WebSocket) -> None:
                     continue
                 await websocket.send_text(_error("rate limit: too many frames per second"))
                 continue
-            reply = _handle_frame(ctx, run_id, text)
+            reply = _handle_frame(ctx, run_id, console_id, text)
             if reply is not None:
                 await websocket.send_text(reply)
     except WebSocketDisconnect:
         pass
     finally:
-        # The socket is gone: the watchdog stops the arm at once, not after the input timeout.
-        loop.set_console(connected=False)
-        # A console that reconnects within the input timeout must not replay its old stick.
-        loop.clear_input()
-        sender.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await sender
+        # The socket is gone: its input is forgotten at once (a console that reconnects within
+        # the input timeout must not replay its old stick), and if it was in control the run's
+        # next open tab takes over; with none left the watchdog holds the arm.
+        loop.close_console(console_id)
+        for task in (sender, closer):
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+
+
+async def _close_when_replaced(websocket: WebSocket, replaced: asyncio.Event) -> None:
+    """Close the socket as soon as its link is re-issued (the console shows it as final)."""
+    await replaced.wait()
+    await websocket.close(code=CLOSE_LINK_REPLACED, reason=LINK_REPLACED_REASON)
 
 
 def _is_estop(text: str) -> bool:
@@ -111,7 +193,7 @@ def _is_estop(text: str) -> bool:
         return False
 
 
-def _handle_frame(ctx: ServerContext, run_id: int, text: str) -> str | None:
+def _handle_frame(ctx: ServerContext, run_id: int, console_id: int, text: str) -> str | None:
     try:
         data = json.loads(text)
     except (json.JSONDecodeError, RecursionError):
@@ -123,15 +205,21 @@ def _handle_frame(ctx: ServerContext, run_id: int, text: str) -> str | None:
         if kind == "gamepad":
             frame = GamepadFrame.model_validate(data)
             snapshot = GamepadSnapshot.parse(frame.axes, frame.buttons)
-            ctx.loop.submit_input(run_id, snapshot, frame.seq)
+            totals = tuple(frame.presses) if frame.presses is not None else None
+            ctx.loop.submit_input(run_id, snapshot, frame.seq, console_id, press_totals=totals)
             return None
         control = ControlFrame.model_validate(data)
     except (ValidationError, ValueError) as exc:
         return _error(_short(exc))
     if control.type == "estop":
+        # Any console, viewer or not, may make the arm safer.
         ctx.loop.estop("console")
     elif control.type == "status":
-        ctx.loop.set_console(visible=control.visible, gamepad=control.gamepad_connected)
+        ctx.loop.set_socket_status(
+            console_id, visible=control.visible, gamepad=control.gamepad_connected
+        )
+    elif control.type == "takeover":
+        ctx.loop.takeover(console_id)
     elif control.type == "ping":
         return json.dumps({"type": "pong", "t_ms": control.t_ms})
     return None
@@ -145,9 +233,24 @@ def _short(exc: Exception) -> str:
     return str(exc)
 
 
-async def _send_states(websocket: WebSocket, ctx: ServerContext, run_id: int) -> None:
+async def _send_states(
+    websocket: WebSocket, ctx: ServerContext, run_id: int, console_id: int
+) -> None:
     period = 1.0 / STATE_HZ
+    told: tuple[str, bool] | None = None
+    # First the scene the console's map draws (it comes from the station, not from the page).
+    await websocket.send_text(SceneMessage.from_geometry(ctx.scene).model_dump_json())
     while True:
+        role = ctx.loop.console_role(console_id)
+        if role != told:
+            if told is None:
+                reason = "connected"
+            elif role[0] == "controller":
+                reason = "granted"
+            else:
+                reason = "taken_over"
+            await websocket.send_text(_control(role[0], reason))
+            told = role
         view = ctx.loop.view
         if view.run_id == run_id or view.run_id is None:
             message = state_message(view).model_dump_json()

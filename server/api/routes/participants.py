@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 
-from server import crud
 from server.api.deps import Admin, Ctx, DbSession
-from server.schemas import ParticipantCreate, ParticipantPublic
+from server.api.schemas import ParticipantCreate, ParticipantPublic
+from server.db import crud
 
 router = APIRouter(tags=["participants"], dependencies=[Admin])
 
@@ -15,15 +15,10 @@ router = APIRouter(tags=["participants"], dependencies=[Admin])
 def create_participant(
     study_id: int, body: ParticipantCreate, session: DbSession, ctx: Ctx
 ) -> ParticipantPublic:
-    try:
-        study = crud.get_study(session, study_id=study_id)
-        participant = crud.create_participant(
-            session, study=study, code=body.code, protocol=ctx.protocol(study.protocol)
-        )
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
-    except crud.Conflict as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    study = crud.get_study(session, study_id=study_id)
+    participant = crud.create_participant(
+        session, study=study, code=body.code, protocol=ctx.protocol(study.protocol)
+    )
     session.commit()
     session.refresh(participant)
     return crud.participant_public(participant)
@@ -31,16 +26,10 @@ def create_participant(
 
 @router.get("/studies/{study_id}/participants")
 def list_participants(study_id: int, session: DbSession) -> list[ParticipantPublic]:
-    try:
-        study = crud.get_study(session, study_id=study_id)
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    study = crud.get_study(session, study_id=study_id)
     return [crud.participant_public(p) for p in study.participants]
 
 
 @router.get("/participants/{participant_id}")
 def get_participant(participant_id: int, session: DbSession) -> ParticipantPublic:
-    try:
-        return crud.participant_public(crud.get_participant(session, participant_id=participant_id))
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    return crud.participant_public(crud.get_participant(session, participant_id=participant_id))

@@ -4,27 +4,51 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from fastapi import APIRouter, HTTPException, Response, status
+from fastapi import APIRouter, Response
 from fastapi.responses import StreamingResponse
 
-from server import crud
 from server.api.deps import Admin, Ctx, DbSession
-from server.export import export_csv, export_json
-from studies.analysis import analyze
+from server.db import crud
+from server.db.export import export_csv, export_json, export_parquet
+from studies.analysis import RunSummary, analyze
 from studies.figures import figure_svg
 
 router = APIRouter(prefix="/studies/{study_id}", tags=["results"], dependencies=[Admin])
 
 
 def _results(session: DbSession, study_id: int) -> dict[str, Any]:
-    try:
-        study = crud.get_study(session, study_id=study_id)
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    study = crud.get_study(session, study_id=study_id)
     spec = study.protocol_spec
     objects = [{"name": o["name"], "grasp": o["grasp"]} for o in spec["objects"]]
     summaries = crud.study_run_summaries(session, study_id=study_id)
-    return analyze(summaries, objects=objects, conditions=tuple(spec["conditions"]))
+    conditions = tuple(spec["conditions"])
+    results = analyze(summaries, objects=objects, conditions=conditions)
+    results["provenance"] = crud.study_results_provenance(session, study=study)
+    results["partial"] = _partial_participants(summaries, conditions)
+    return results
+
+
+def _partial_participants(
+    summaries: list[RunSummary], conditions: tuple[str, ...]
+) -> list[dict[str, Any]]:
+    """Participants with a finished run in some but not every condition (an addition to the
+    contract's JSON): the paired tests leave them out, and the page says so with the reason."""
+    done: dict[str, list[str]] = {}
+    for s in summaries:
+        done.setdefault(s.participant, []).append(s.condition)
+    partial = []
+    for code, have in done.items():
+        missing = [c for c in conditions if c not in have]
+        if missing:
+            partial.append(
+                {
+                    "participant": code,
+                    "finished": [c for c in conditions if c in have],
+                    "missing": missing,
+                    "reason": f"no finished {' or '.join(missing)} run: a paired test needs both",
+                }
+            )
+    return partial
 
 
 @router.get("/results")
@@ -43,18 +67,21 @@ def figure(study_id: int, kind: Literal["metrics", "per_object"], session: DbSes
 def export(
     study_id: int,
     kind: Literal["runs", "trials", "samples"],
-    fmt: Literal["csv", "json"],
+    fmt: Literal["csv", "json", "parquet"],
     session: DbSession,
     ctx: Ctx,
 ) -> StreamingResponse:
-    """Streamed export (constant memory) with the columns of CONTRACTS.md §6."""
-    try:
-        crud.get_study(session, study_id=study_id)
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    """Streamed export (constant memory) with the columns of CONTRACTS.md §6, as CSV, JSON
+    or Parquet (for pandas and R)."""
+    crud.get_study(session, study_id=study_id)
     # The export reads on its own connection for as long as the client downloads.
-    body = (export_csv if fmt == "csv" else export_json)(ctx.engine, study_id=study_id, kind=kind)
-    media = "text/csv" if fmt == "csv" else "application/json"
+    writer = {"csv": export_csv, "json": export_json, "parquet": export_parquet}[fmt]
+    body = writer(ctx.engine, study_id=study_id, kind=kind)
+    media = {
+        "csv": "text/csv",
+        "json": "application/json",
+        "parquet": "application/vnd.apache.parquet",
+    }[fmt]
     filename = f"study{study_id}_{kind}.{fmt}"
     return StreamingResponse(
         body,

@@ -6,31 +6,23 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, status
 
-from server import crud, run_control
 from server.api.deps import Admin, Ctx, DbSession
-from server.schemas import RunCreate, RunCreated, RunPublic, StateMessage
-from server.state_message import state_message
+from server.api.schemas import RunCreate, RunCreated, RunPublic, StateMessage
+from server.api.state_message import state_message
+from server.db import crud
+from server.loop import run_control
 
 router = APIRouter(tags=["runs"], dependencies=[Admin])
 
 
-def _http(exc: Exception) -> HTTPException:
-    if isinstance(exc, crud.NotFound):
-        return HTTPException(status.HTTP_404_NOT_FOUND, str(exc))
-    return HTTPException(status.HTTP_409_CONFLICT, str(exc))
-
-
 @router.post("/participants/{participant_id}/runs", status_code=status.HTTP_201_CREATED)
 def create_run(participant_id: int, body: RunCreate, session: DbSession, ctx: Ctx) -> RunCreated:
-    try:
-        participant = crud.get_participant(session, participant_id=participant_id)
-        protocol = ctx.protocol(participant.study.protocol)
-        run, token = crud.create_run(
-            session, participant=participant, condition=body.condition, protocol=protocol,
-            seed=body.seed,
-        )  # fmt: skip
-    except (crud.NotFound, crud.Conflict) as exc:
-        raise _http(exc) from exc
+    participant = crud.get_participant(session, participant_id=participant_id)
+    protocol = ctx.protocol(participant.study.protocol)
+    run, token = crud.create_run(
+        session, participant=participant, condition=body.condition, protocol=protocol,
+        seed=body.seed, station=ctx.station,
+    )  # fmt: skip
     session.commit()
     run = crud.get_run(session, run_id=run.id)
     return RunCreated(**crud.run_public(run).model_dump(), operator_token=token)
@@ -38,25 +30,19 @@ def create_run(participant_id: int, body: RunCreate, session: DbSession, ctx: Ct
 
 @router.get("/runs/{run_id}")
 def get_run(run_id: int, session: DbSession) -> RunPublic:
-    try:
-        return crud.run_public(crud.get_run(session, run_id=run_id))
-    except crud.NotFound as exc:
-        raise _http(exc) from exc
+    return crud.run_public(crud.get_run(session, run_id=run_id))
 
 
 def _lifecycle(run_id: int, session: DbSession, ctx: Ctx, action: str) -> RunPublic:
-    try:
-        run = crud.get_run(session, run_id=run_id)
-        if action == "start":
-            run_control.start_run(ctx, session, run)
-        elif action == "finish":
-            run_control.finish_run(ctx, session, run)
-        elif action == "abort":
-            run_control.finish_run(ctx, session, run, abort=True)
-        else:
-            run_control.simulate_run(ctx, session, run)
-    except (crud.NotFound, crud.Conflict) as exc:
-        raise _http(exc) from exc
+    run = crud.get_run(session, run_id=run_id)
+    if action == "start":
+        run_control.start_run(ctx, session, run)
+    elif action == "finish":
+        run_control.finish_run(ctx, session, run)
+    elif action == "abort":
+        run_control.finish_run(ctx, session, run, abort=True)
+    else:
+        run_control.simulate_run(ctx, session, run)
     session.expire_all()
     return crud.run_public(crud.get_run(session, run_id=run_id))
 
@@ -83,11 +69,8 @@ def restart_run(run_id: int, session: DbSession, ctx: Ctx) -> RunCreated:
 
     To resume an interrupted run at its next object instead, ``POST /runs/{id}/start`` it.
     """
-    try:
-        run = crud.get_run(session, run_id=run_id)
-        new_run, token = run_control.restart_run(ctx, session, run)
-    except (crud.NotFound, crud.Conflict) as exc:
-        raise _http(exc) from exc
+    run = crud.get_run(session, run_id=run_id)
+    new_run, token = run_control.restart_run(ctx, session, run)
     fresh = crud.get_run(session, run_id=new_run.id)
     return RunCreated(**crud.run_public(fresh).model_dump(), operator_token=token)
 
@@ -101,10 +84,7 @@ def simulate_run(run_id: int, session: DbSession, ctx: Ctx) -> RunPublic:
 @router.get("/runs/{run_id}/state")
 def run_state(run_id: int, session: DbSession, ctx: Ctx) -> StateMessage:
     """The latest state message of the run's loop (the operator WebSocket's ``state``)."""
-    try:
-        crud.get_run(session, run_id=run_id)
-    except crud.NotFound as exc:
-        raise _http(exc) from exc
+    crud.get_run(session, run_id=run_id)
     view = ctx.loop.view
     if view.run_id != run_id:
         raise HTTPException(status.HTTP_409_CONFLICT, f"run {run_id} is not loaded on the robot")
@@ -124,5 +104,7 @@ def loop_status(ctx: Ctx) -> dict[str, Any]:
         "overruns": loop.stats.overruns,
         "p99_deviation_ms": p99,
         "estop": loop.station.controller.estop,
-        "console_connected": loop.console.connected,
+        "console_connected": loop.console_connected,
+        "station": ctx.station,
+        "alerts": list(ctx.writer.alerts),
     }

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 
-from server import crud
 from server.api.deps import Admin, Ctx, DbSession
-from server.schemas import StudyCreate, StudyPublic
+from server.api.schemas import StudyCreate, StudyPublic
+from server.db import crud
 
 router = APIRouter(prefix="/studies", tags=["studies"], dependencies=[Admin])
 
@@ -25,7 +25,4 @@ def list_studies(session: DbSession) -> list[StudyPublic]:
 
 @router.get("/{study_id}")
 def get_study(study_id: int, session: DbSession) -> StudyPublic:
-    try:
-        return crud.study_public(session, crud.get_study(session, study_id=study_id))
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    return crud.study_public(session, crud.get_study(session, study_id=study_id))

@@ -2,27 +2,24 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter
 
-from server import crud
 from server.api.deps import Admin, DbSession
-from server.schemas import TrialPublic, TrialUpdate
+from server.api.schemas import TrialPublic, TrialUpdate
+from server.db import crud
 
 router = APIRouter(prefix="/trials", tags=["trials"], dependencies=[Admin])
 
 
 @router.patch("/{trial_id}")
 def update_trial(trial_id: int, body: TrialUpdate, session: DbSession) -> TrialPublic:
-    try:
-        trial = crud.update_trial(
-            session,
-            trial_id=trial_id,
-            success=body.success,
-            failure_reason=body.failure_reason,
-            note=body.note,
-        )
-    except crud.NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    trial = crud.update_trial(
+        session,
+        trial_id=trial_id,
+        success=body.success,
+        failure_reason=body.failure_reason,
+        note=body.note,
+    )
     crud.record_event(
         session,
         run_id=trial.run_id,

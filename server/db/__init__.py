@@ -1,0 +1,1 @@
+"""The database: engine and migrations, models, data access, sample writer, spool, exports."""

@@ -1,0 +1,209 @@
+"""A disk spool for samples while the database is away, and its replay once it is back.
+
+When PostgreSQL stops in the middle of a run, the sample writer hands each batch it cannot write
+to ``FileSpool.spill``, which appends it to a JSON-lines file in the data directory and fsyncs it
+before returning. ``SpoolReplayer`` watches that folder and, once the database answers again,
+submits the spooled rows through the same writer. The writer's ``ON CONFLICT DO NOTHING`` insert
+means a row that did reach the database before it went away is not doubled.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+
+from server.db.sample_writer import SampleRow, SampleWriter
+
+log = logging.getLogger(__name__)
+_BYTES_FIELDS = {f.name for f in fields(SampleRow) if f.type in ("bytes", bytes)}
+
+
+def _encode(row: SampleRow) -> str:
+    data: dict[str, Any] = {}
+    for f in fields(SampleRow):
+        value = getattr(row, f.name)
+        data[f.name] = (
+            base64.b64encode(value).decode("ascii") if isinstance(value, bytes) else value
+        )
+    return json.dumps(data, separators=(",", ":"))
+
+
+def _decode(line: str) -> SampleRow:
+    data = json.loads(line)
+    for name in _BYTES_FIELDS:
+        data[name] = base64.b64decode(data[name])
+    return SampleRow(**data)
+
+
+class FileSpool:
+    """Appends spilled batches to ``directory/spool-<time>.jsonl`` (one file per outage)."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        # 0700: spooled samples are participant data. A directory that cannot be made now (a
+        # missing or read-only mount) is tried again at the first spill.
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+        except OSError as exc:
+            log.error("spool directory %s cannot be created: %s", directory, exc)
+        self._lock = threading.Lock()
+        self._current: Path | None = None
+
+    def spill(self, rows: Sequence[SampleRow]) -> None:
+        """Appends rows to this outage's file and fsyncs it.
+
+        Raises:
+            OSError: When the spool cannot keep them (full, read-only, missing). The part of
+                the batch written is cut off again, so that the file holds whole batches and a
+                file left empty is not kept to be replayed for ever.
+        """
+        data = "".join(_encode(row) + "\n" for row in rows).encode("utf-8")
+        with self._lock:
+            new_file = self._current is None
+            if self._current is None:
+                self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+                self._current = self.directory / f"spool-{time.time_ns()}.jsonl"
+            path = self._current
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+            try:
+                size = os.fstat(fd).st_size
+                try:
+                    view = memoryview(data)
+                    while view:
+                        view = view[os.write(fd, view) :]
+                    # Durable before the writer counts the rows as safe.
+                    os.fsync(fd)
+                except OSError:
+                    with contextlib.suppress(OSError):
+                        os.ftruncate(fd, size)
+                    if size == 0:
+                        with contextlib.suppress(OSError):
+                            path.unlink()
+                        self._current = None
+                    raise
+            finally:
+                os.close(fd)
+        # Once per outage at warning level: during one the writer spills every batch interval.
+        log.log(
+            logging.WARNING if new_file else logging.DEBUG,
+            "database unavailable: spooled %d sample(s) to %s",
+            len(rows),
+            self._current,
+        )
+
+    def close_file(self) -> None:
+        """Start a new file for the next outage (the current one may now be replayed)."""
+        with self._lock:
+            self._current = None
+
+    def files(self) -> list[Path]:
+        with self._lock:
+            current = self._current
+        return sorted(p for p in self.directory.glob("spool-*.jsonl") if p != current)
+
+    def pending_files(self) -> list[Path]:
+        return sorted(self.directory.glob("spool-*.jsonl"))
+
+
+def read_spool(path: Path) -> Iterator[SampleRow]:
+    with path.open(encoding="utf-8") as fh:
+        for line in fh:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                yield _decode(line)
+            except (ValueError, TypeError, KeyError):
+                # A line cut short by a crash during spill: everything before it is intact.
+                log.error("skipping a damaged line in %s", path)
+
+
+def _empty(path: Path) -> bool:
+    try:
+        return path.stat().st_size == 0
+    except FileNotFoundError:
+        return False
+
+
+class SpoolReplayer:
+    """Replays spool files through the writer whenever the database answers."""
+
+    def __init__(
+        self, spool: FileSpool, writer: SampleWriter, engine: sa.Engine, *, interval_s: float = 2.0
+    ) -> None:
+        self.spool = spool
+        self.writer = writer
+        self.engine = engine
+        self.interval_s = interval_s
+        self.replayed = 0
+        # The replay thread and a run being finished (server.loop.run_control) both replay; one at a
+        # time, so that a file is not read twice and then unlinked twice.
+        self._replay_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="spool-replay", daemon=True)
+        self._thread.start()
+
+    def _database_up(self) -> bool:
+        try:
+            with self.engine.connect() as conn:
+                conn.execute(sa.text("SELECT 1"))
+            return True
+        except sa.exc.SQLAlchemyError:
+            return False
+
+    def replay_once(self) -> int:
+        """Replay every finished spool file now; returns the rows submitted."""
+        with self._replay_lock:
+            return self._replay_locked()
+
+    def _replay_locked(self) -> int:
+        if not self.spool.pending_files() or not self._database_up():
+            return 0
+        # The database is back: this outage's file is complete.
+        self.spool.close_file()
+        total = 0
+        for path in self.spool.files():
+            if _empty(path):
+                # Nothing to replay (a spill that failed on a full disk): never retry it.
+                with contextlib.suppress(OSError):
+                    path.unlink()
+                continue
+            rows = 0
+            for row in read_spool(path):
+                while not self.writer.submit(row):
+                    # The queue is full (a live run is writing too): let it drain.
+                    self.writer.flush(5.0)
+                rows += 1
+            # flush() is true once every row is durable: written, or spilled again to a new spool
+            # file if the database went away once more. Either way this file can go.
+            if self.writer.flush(60.0):
+                path.unlink()
+                total += rows
+                log.info("replayed %d spooled sample(s) from %s", rows, path.name)
+            else:
+                log.warning("replay of %s did not complete; will retry", path.name)
+                break
+        self.replayed += total
+        return total
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self.replay_once()
+            except Exception:
+                log.exception("spool replay failed; will retry")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)

@@ -1,0 +1,188 @@
+"""One process per station: an exclusive lock on the data directory and, on PostgreSQL, a session
+advisory lock keyed by the station's name.
+
+Both are taken before the server touches any data (no migration, no token file, no "mark the
+runs interrupted"), so a second ``riso serve`` for a station that is already served refuses to
+start and changes nothing. Both are released by the operating system or the database when the
+holder dies, even by ``kill -9``: a crashed station can be started again at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import os
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import sqlalchemy as sa
+
+log = logging.getLogger(__name__)
+
+LOCK_FILE_NAME = "station.lock"
+
+
+class StationBusy(RuntimeError):
+    """The station (or its data directory) is held by another process; the message names it."""
+
+
+@dataclass
+class StationLock:
+    """The locks one server holds for its station until :meth:`release`.
+
+    Attributes:
+        station: The station's name.
+        fds: Open lock files (data directory, and the spool directory when elsewhere).
+        pg_connection: The PostgreSQL connection that owns the advisory lock (a session lock
+            lives as long as its connection), or ``None`` on SQLite.
+    """
+
+    station: str
+    fds: list[int]
+    pg_connection: sa.Connection | None = None
+
+    def release(self) -> None:
+        if self.pg_connection is not None:
+            with contextlib.suppress(Exception):
+                self.pg_connection.close()
+            self.pg_connection = None
+        for fd in self.fds:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self.fds = []
+
+
+def private_dir(path: Path) -> None:
+    """Creates ``path`` (and parents) and makes it 0700: participant data is for this user only."""
+    path.mkdir(parents=True, exist_ok=True, mode=0o700)
+    with contextlib.suppress(PermissionError):
+        if path.stat().st_mode & 0o077:
+            path.chmod(0o700)
+
+
+def _holder_text(station: str) -> str:
+    return json.dumps(
+        {"pid": os.getpid(), "host": socket.gethostname(), "station": station, "since": time.time()}
+    )
+
+
+def _describe(raw: str) -> str:
+    try:
+        data = json.loads(raw)
+        return f"riso pid {data['pid']} on host {data['host']} (station {data['station']!r})"
+    except (ValueError, KeyError, TypeError):
+        return "another process (no holder recorded)"
+
+
+def lock_directory(directory: Path, station: str) -> int:
+    """Takes the exclusive lock on ``directory/station.lock``; returns its descriptor.
+
+    Raises:
+        StationBusy: When another process holds it, naming that process.
+    """
+    private_dir(directory)
+    path = directory / LOCK_FILE_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        os.close(fd)
+        raise StationBusy(
+            f"{directory} is in use by {_describe(holder)}; stop that server first, or give this "
+            "one its own RISO_DATA_DIR (and RISO_STATION)"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, _holder_text(station).encode(), 0)
+    return fd
+
+
+# The key mixes in the database and the schema: two deployments in two schemas of one database
+# (as the tests run) are two different labs, whatever their stations are called.
+_KEY_SQL = (
+    "SELECT hashtextextended(current_database() || '/' || coalesce(current_schema(), '') "
+    "|| '/riso-station/' || %(station)s, 0)"
+)
+_HOLDER_SQL = (
+    "SELECT a.pid, a.application_name, host(a.client_addr), a.backend_start "
+    "FROM pg_locks l JOIN pg_stat_activity a ON a.pid = l.pid "
+    "WHERE l.locktype = 'advisory' AND l.granted AND l.objsubid = 1 "
+    "AND l.classid::bigint = %(hi)s AND l.objid::bigint = %(lo)s"
+)
+
+
+def lock_postgres_station(engine: sa.Engine, station: str) -> sa.Connection:
+    """Takes the session advisory lock of ``station`` on its own connection and returns it.
+
+    The connection carries ``application_name`` ``riso <station> pid=<pid> host=<host>`` so that
+    a refused second server (and ``pg_stat_activity``) can name the holder.
+
+    Raises:
+        StationBusy: When another session holds the station, naming it.
+    """
+    connection = engine.connect()
+    try:
+        name = f"riso {station} pid={os.getpid()} host={socket.gethostname()}"[:63]
+        connection.exec_driver_sql(
+            "SELECT set_config('application_name', %(n)s, false)", {"n": name}
+        )
+        key = int(connection.exec_driver_sql(_KEY_SQL, {"station": station}).scalar_one())
+        got = connection.exec_driver_sql(
+            "SELECT pg_try_advisory_lock(%(key)s)", {"key": key}
+        ).scalar_one()
+        if not got:
+            holder = connection.exec_driver_sql(
+                _HOLDER_SQL, {"hi": (key >> 32) & 0xFFFFFFFF, "lo": key & 0xFFFFFFFF}
+            ).first()
+            connection.rollback()
+            who = (
+                f"{holder[1] or 'a client'} (PostgreSQL backend {holder[0]} from "
+                f"{holder[2] or 'a local socket'}, since {holder[3]:%Y-%m-%d %H:%M:%S %Z})"
+                if holder is not None
+                else "another session"
+            )
+            raise StationBusy(
+                f"station {station!r} is already served on this database by {who}; stop it "
+                "first, or name this server's station with RISO_STATION"
+            )
+        # A session lock outlives the transaction that took it; end that transaction so the
+        # connection holds no snapshot for the server's lifetime.
+        connection.commit()
+    except BaseException:
+        connection.close()
+        raise
+    return connection
+
+
+def hold_station(
+    station: str, *, data_dir: Path, spool_dir: Path, engine: sa.Engine | None
+) -> StationLock:
+    """Takes every lock of a station, in the order that touches least: files first, then the
+    database. On any refusal the locks already taken are released again.
+
+    Args:
+        station: The station's name.
+        data_dir: The data directory (created 0700 if missing).
+        spool_dir: The spool directory; locked too when it is not inside ``data_dir``.
+        engine: The PostgreSQL engine, or ``None`` for SQLite (the data directory's lock then
+            covers the database file).
+
+    Raises:
+        StationBusy: Naming the process that holds the station.
+    """
+    lock = StationLock(station, [])
+    try:
+        lock.fds.append(lock_directory(data_dir, station))
+        if not spool_dir.is_relative_to(data_dir):
+            lock.fds.append(lock_directory(spool_dir, station))
+        if engine is not None and engine.dialect.name == "postgresql":
+            lock.pg_connection = lock_postgres_station(engine, station)
+    except BaseException:
+        lock.release()
+        raise
+    log.info("holding station %r (data dir %s)", station, data_dir)
+    return lock

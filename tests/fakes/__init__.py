@@ -1,0 +1,1 @@
+"""Fakes and simulated devices used only by the tests."""

@@ -1,0 +1,189 @@
+"""Stations (issue 13 §1): one process per station, several stations on one PostgreSQL.
+
+Real ``riso serve`` processes on free loopback ports, driven over REST and the operator socket;
+PostgreSQL is the shared test server, each test in its own schema. What was stored is read with
+plain SQLAlchemy Core, not through the server.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from server.config import SQLITE_FILE_NAME
+from server.db.engine import make_engine
+from tests.server.conftest import POSTGRES_URL, PostgresSchemas, _postgres_unreachable_reason
+from tests.server.processes import _operator, new_run, pg_url, serve, stop, try_serve
+from tests.server.test_crash_safety import _report
+
+pytestmark = pytest.mark.timeout(300)
+
+#: Largest end-effector step between two consecutive stored ticks [m]: the arm's top speed is
+#: 0.25 m/s, 2.5 mm per 10 ms tick; samples of two runs mixed into one gave 20-25 cm jumps.
+MAX_STEP_M = 0.01
+
+
+@pytest.fixture
+def pg_schema() -> Iterator[str]:
+    reason = _postgres_unreachable_reason()
+    if reason is not None:
+        pytest.skip(reason)
+    admin = sa.create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+    schemas = PostgresSchemas(admin)
+    name = schemas.create()
+    try:
+        yield name
+    finally:
+        schemas.drop(name)
+        admin.dispose()
+
+
+def _samples(engine: sa.Engine, run_id: int) -> np.ndarray:
+    with engine.connect() as connection:
+        rows = connection.execute(
+            sa.text(
+                "SELECT tick, t_s, ee_x_m, ee_y_m, ee_z_m FROM samples WHERE run_id = :r "
+                "ORDER BY tick"
+            ),
+            {"r": run_id},
+        ).all()
+    return np.array([tuple(r) for r in rows], dtype=np.float64)
+
+
+def _assert_one_run(samples: np.ndarray) -> None:
+    """Every tick once, time forward, and no jump no single arm could make in one tick."""
+    assert len(samples) > 50
+    assert np.array_equal(samples[:, 0], np.arange(len(samples))), "gaps or doubles in ticks"
+    assert np.all(np.diff(samples[:, 1]) > 0), "t_s does not increase"
+    steps = np.linalg.norm(np.diff(samples[:, 2:5], axis=0), axis=1)
+    assert steps.max() < MAX_STEP_M, f"a {steps.max():.3f} m jump: samples of another run"
+
+
+def _drive(operator: Any, axes: list[float], seconds: float) -> None:
+    operator.hold(axes, seconds)
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgresql"])
+def test_a_second_server_for_the_same_station_refuses_and_the_first_run_goes_on(
+    database: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
+    data_a = tmp_path / "a"
+    env: dict[str, str] = {"RISO_STATION": "rig-1"}
+    if database == "postgresql":
+        schema = request.getfixturevalue("pg_schema")
+        env["RISO_DATABASE_URL"] = pg_url(POSTGRES_URL, schema)
+        engine = make_engine(POSTGRES_URL, schema=schema)
+        # Same database and station, its own data directory: only the advisory lock stops it.
+        data_b = tmp_path / "b"
+    else:
+        engine = make_engine(f"sqlite:///{data_a / SQLITE_FILE_NAME}")
+        data_b = data_a
+    served = serve(data_a, env, log_dir=tmp_path)
+    try:
+        run = new_run(served.api, "station")
+        operator = _operator(served, run["operator_token"])
+        operator.wait_for_state()
+        _drive(operator, [0.0, -0.6, 0.0, 0.0], 0.5)
+
+        refused = try_serve(data_b, env)
+        assert refused.returncode == 3, refused.output
+        assert f"pid={served.process.pid}" in refused.output or (
+            f"pid {served.process.pid}" in refused.output
+        ), refused.output
+        _report("second server for station rig-1 (%s) refused in %.2f s: %s", database,
+                refused.seconds, refused.output.strip().splitlines()[-1])  # fmt: skip
+
+        # The first server's run is untouched: still running, still driven, still recorded.
+        assert served.api.get(f"/api/runs/{run['id']}").json()["status"] == "running"
+        seen_s = operator.state_arrived_s
+        _drive(operator, [0.0, 0.6, 0.0, 0.0], 0.5)
+        assert operator.state_arrived_s > seen_s
+        operator.close()
+        finished = served.api.post(f"/api/runs/{run['id']}/finish")
+        assert finished.status_code == 200 and finished.json()["status"] == "finished"
+        assert finished.json()["station"] == "rig-1"
+        _assert_one_run(_samples(engine, run["id"]))
+    finally:
+        served.stop()
+        engine.dispose()
+
+
+def _loop_p99_ms(served: Any, seconds: float) -> float:
+    """The loop's p99 period deviation [ms] as its /api/loop reports it after ``seconds``."""
+    time.sleep(seconds)
+    value = served.api.get("/api/loop").json()["p99_deviation_ms"]
+    return float(value)
+
+
+def test_two_stations_share_one_postgresql(tmp_path: Path, pg_schema: str) -> None:
+    url = pg_url(POSTGRES_URL, pg_schema)
+    engine = make_engine(POSTGRES_URL, schema=pg_schema)
+    a = serve(tmp_path / "a", {"RISO_STATION": "station-a", "RISO_DATABASE_URL": url})
+    b = serve(tmp_path / "b", {"RISO_STATION": "station-b", "RISO_DATABASE_URL": url})
+    try:
+        run_a = new_run(a.api, "lab A", seed=3)
+        run_b = new_run(b.api, "lab B", seed=5)
+        op_a = _operator(a, run_a["operator_token"])
+        op_b = _operator(b, run_b["operator_token"])
+        op_a.wait_for_state()
+        op_b.wait_for_state()
+        # Both operators drive at once, in opposite directions.
+        drivers = [
+            threading.Thread(target=_drive, args=(op_a, [0.0, -0.5, 0.0, 0.0], 3.0)),
+            threading.Thread(target=_drive, args=(op_b, [0.0, 0.5, 0.0, 0.0], 3.0)),
+        ]
+        for t in drivers:
+            t.start()
+        p99 = [_loop_p99_ms(a, 2.5), _loop_p99_ms(b, 0.0)]
+        for t in drivers:
+            t.join()
+        _report("loop p99 with a run on each of two stations on one PostgreSQL: "
+                "%.2f ms (station-a), %.2f ms (station-b)", *p99)  # fmt: skip
+
+        # Each station drives only its own runs; the other's are refused, named.
+        wrong = b.api.post(f"/api/runs/{run_a['id']}/finish")
+        assert wrong.status_code == 409 and "station-a" in wrong.json()["detail"], wrong.text
+        # The dashboard of either station lists both stations' runs.
+        assert b.api.get(f"/api/runs/{run_a['id']}").json()["station"] == "station-a"
+        assert a.api.get(f"/api/runs/{run_b['id']}").json()["station"] == "station-b"
+
+        # Station B restarts: its start-up leaves station A's running run alone.
+        op_b.close()
+        code, _ = stop(b)
+        assert code == 0
+        assert a.api.get(f"/api/runs/{run_a['id']}").json()["status"] == "running"
+        b = serve(tmp_path / "b", {"RISO_STATION": "station-b", "RISO_DATABASE_URL": url})
+        assert a.api.get(f"/api/runs/{run_a['id']}").json()["status"] == "running"
+        assert b.api.get(f"/api/runs/{run_b['id']}").json()["status"] == "interrupted"
+        seen_s = op_a.state_arrived_s
+        _drive(op_a, [0.0, 0.5, 0.0, 0.0], 0.5)
+        assert op_a.state_arrived_s > seen_s, "station A's console lost its state feed"
+        op_a.close()
+        assert a.api.post(f"/api/runs/{run_a['id']}/finish").json()["status"] == "finished"
+
+        samples_a, samples_b = _samples(engine, run_a["id"]), _samples(engine, run_b["id"])
+        _assert_one_run(samples_a)
+        _assert_one_run(samples_b)
+        # The two runs moved apart: A to +x, B to −x (no sample of one in the other).
+        assert samples_a[-1, 2] - samples_a[0, 2] > 0.1
+        assert samples_b[:, 2].max() - samples_b[0, 2] < 0.01
+        # The p99 is a figure for the closing note (riso bench owns timing targets).
+        assert all(v > 0.0 for v in p99)
+    finally:
+        a.stop()
+        b.stop()
+        engine.dispose()
+
+
+def test_start_up_refuses_a_bad_station_name(tmp_path: Path) -> None:
+    refused = try_serve(tmp_path / "d", {"RISO_STATION": "rig 1; drop"})
+    assert refused.returncode != 0
+    assert "RISO_STATION" in refused.output
+    assert not (tmp_path / "d" / SQLITE_FILE_NAME).exists(), "a refused server touched data"
