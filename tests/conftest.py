@@ -11,9 +11,11 @@ random order, pytest-randomly).
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import socket
+import sys
 import subprocess
 import time
 from collections.abc import Iterator
@@ -52,6 +54,34 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             marker = FIXTURE_MARKERS.get(fixture)
             if marker is not None and item.get_closest_marker(marker) is None:
                 item.add_marker(marker)
+
+
+#: Wall-clock bound on one test (setup, call and teardown) [s], past which the whole run stops
+#: with every thread's stack printed. pytest-timeout (300 s in pyproject.toml) fails a slow test
+#: gracefully, but only by a signal the main thread handles between Python instructions: a call
+#: blocked inside a C extension (libfranka's TCP reads retry on EINTR) never sees it, and CI then
+#: waits out its 90 minutes with nothing said. faulthandler's timer is a C thread: it prints and
+#: exits whatever the main thread is doing. Ours: twice the graceful bound.
+HARD_TIMEOUT_S = 600.0
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    faulthandler.dump_traceback_later(HARD_TIMEOUT_S, exit=True, file=sys.__stderr__)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Say the order's seed before the first test, also under ``-q``: a run that never ends
+    (CI's time limit) has no summary, and the seed is what replays its order."""
+    config = session.config
+    seed = config.getoption("randomly_seed", default=None)
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None and isinstance(seed, int):
+        reporter.write_line(f"random order: --randomly-seed={seed}")
 
 
 def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
@@ -95,6 +125,10 @@ def franky_sim_server() -> Iterator[str]:
     if built.returncode != 0:
         pytest.skip(f"cannot build the franky-sim venv: {built.stderr.strip()[-400:]}")
     python = built.stdout.strip().splitlines()[-1]
+    # Its output goes to a file, never to a pipe nobody reads: a full pipe would block the
+    # simulator on a write, and every franky call waiting on it.
+    log_path = ROOT / ".cache" / "franky-sim.log"
+    log_file = log_path.open("w")
     proc = subprocess.Popen(
         [
             python,
@@ -105,18 +139,18 @@ def franky_sim_server() -> Iterator[str]:
             "--hostname",
             FRANKY_SIM_HOST,
         ],
-        stdout=subprocess.PIPE,
+        stdout=log_file,
         stderr=subprocess.STDOUT,
-        text=True,
     )
-    deadline = time.monotonic() + 60.0
-    while not _port_open(FCI_PORT):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            out = proc.stdout.read() if proc.stdout else ""
-            pytest.skip(f"franky-sim did not start: {out.strip()[-400:]}")
-        time.sleep(0.2)
     try:
+        deadline = time.monotonic() + 60.0
+        while not _port_open(FCI_PORT):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                proc.wait(10)
+                out = log_path.read_text(errors="replace")
+                pytest.skip(f"franky-sim did not start: {out.strip()[-400:]}")
+            time.sleep(0.2)
         yield FRANKY_SIM_HOST
     finally:
         proc.terminate()
@@ -124,6 +158,8 @@ def franky_sim_server() -> Iterator[str]:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait(10)
+        log_file.close()
 
 
 #: franky-sim's own start posture (``franky_sim.constants.DEFAULT_INITIAL_JOINT_POS``) [rad].
@@ -149,7 +185,9 @@ def _home_franky_sim(host: str) -> None:
     robot = franky.Robot(host, realtime_config=franky.RealtimeConfig.Ignore)
     robot.recover_from_errors()
     robot.relative_dynamics_factor = 0.3
-    robot.move(franky.JointMotion(franky.JointState(list(FRANKY_SIM_START_Q_RAD))))
+    # Asynchronous, and every wait below bounded: a blocking franky call waits inside libfranka,
+    # where no test timeout reaches it, so a stalled simulator would hang the whole run.
+    robot.move(franky.JointMotion(franky.JointState(list(FRANKY_SIM_START_Q_RAD))), asynchronous=True)
     deadline = time.monotonic() + HOMING_WALL_S
     while True:
         state = robot.state
@@ -163,10 +201,15 @@ def _home_franky_sim(host: str) -> None:
                 f" {off_rad:.4f} rad off, {speed_radps:.4f} rad/s (t = {state.time.to_sec()} s)"
             )
         time.sleep(0.01)
+    if not robot.join_motion(HOMING_WALL_S):
+        pytest.fail(f"franky-sim's homing motion did not end within {HOMING_WALL_S} s")
     gripper = franky.Gripper(host)
-    opened = gripper.move(gripper.max_width, 0.1)
+    opening = gripper.move_async(gripper.max_width, 0.1)
+    if not opening.wait(HOMING_WALL_S):
+        pytest.fail(f"franky-sim's hand did not answer an open command within {HOMING_WALL_S} s")
+    opened = opening.get()
     # franky-sim takes one client at a time: disconnect before the test connects.
-    del robot, gripper
+    del robot, gripper, opening
     assert opened, "franky-sim's hand did not open"
 
 

@@ -48,6 +48,12 @@ log = logging.getLogger(__name__)
 
 SignalKind = Literal["twist", "joint"]
 
+#: How long a stopped motion may take to end [s]. franky's stop decelerates within libfranka's
+#: limits (well under a second from the speeds the controller commands); an unbounded join would
+#: hang the control loop inside libfranka, where nothing can interrupt it, if the robot stopped
+#: answering. Ours: a margin over the deceleration.
+STOP_JOIN_TIMEOUT_S = 2.0
+
 
 def _import_franky() -> Any:
     return import_sdk("franky", device="the Franka arm", package="franky-control", extra="franka")
@@ -179,7 +185,7 @@ class FrankaArm(Arm):
                 if self._signal is not None and self._signal != kind:
                     # franky refuses to change the control signal type mid-motion: stop first.
                     robot.stop()
-                    robot.join_motion()
+                    self._join_stopped(robot)
                 robot.move(make_motion(), asynchronous=True)
                 self._signal = kind
                 return
@@ -209,7 +215,7 @@ class FrankaArm(Arm):
         robot = self._r()
         try:
             robot.stop()
-            robot.join_motion()
+            self._join_stopped(robot)
         except self._franky.ControlException:
             # A motion stopped by us ends with an exception in its thread; it is not an error.
             log.debug("%s: motion ended on stop", self.name, exc_info=True)
@@ -217,6 +223,12 @@ class FrankaArm(Arm):
             raise DeviceError(f"{self.name}: stop failed: {exc}") from exc
         finally:
             self._signal = None
+
+    def _join_stopped(self, robot: Any) -> None:
+        if not robot.join_motion(STOP_JOIN_TIMEOUT_S):
+            raise DeviceError(
+                f"{self.name}: the stopped motion did not end within {STOP_JOIN_TIMEOUT_S} s"
+            )
 
     def recover(self) -> bool:
         robot = self._r()

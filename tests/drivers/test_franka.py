@@ -131,8 +131,8 @@ class _ReflexRobot:
     def stop(self) -> None:
         pass
 
-    def join_motion(self) -> None:
-        pass
+    def join_motion(self, timeout: float | None = None) -> bool:
+        return True  # franky's signature: True when the motion ended within the timeout
 
 
 def _arm_with(robot: _ReflexRobot, franky: _FakeFranky, budget: int) -> FrankaArm:
