@@ -20,12 +20,16 @@ run: install
 # Random order (pytest-randomly, named with -p so a missing plugin fails instead of running in
 # file order); the seed is printed at the end: `--randomly-seed=N` replays that order.
 PYTEST := $(BIN)/python -m pytest -p randomly -q -rs
+# A test that outruns twice its timeout ends the run (tests/conftest.py) and leaves every
+# thread's stack in this file: printed when pytest fails.
+HANG_STACKS := artifacts/hang-stacks.txt
+SAY_HANG := { test -s $(HANG_STACKS) && cat $(HANG_STACKS); true; }
 # The markers registered in pyproject.toml, each a device family or service.
 MARKERS = $(shell $(BIN)/python -c "import tomllib; print(' '.join(m.split(':')[0] for m in tomllib.load(open('pyproject.toml', 'rb'))['tool']['pytest']['ini_options']['markers']))")
 
 test: install
 	bash scripts/test-prereqs.sh
-	$(PYTEST)
+	$(PYTEST) || { rc=$$?; $(SAY_HANG); exit $$rc; }
 
 # Each marker's tests on their own (`pytest -m franky_sim` must not lean on what other tests
 # left behind), every marker run even after a failure. pytest exits 5 when a marker selects
@@ -34,7 +38,7 @@ test-markers: install
 	bash scripts/test-prereqs.sh
 	@failed=""; for marker in $(MARKERS); do \
 		echo "== pytest -m $$marker"; \
-		$(PYTEST) -m $$marker; rc=$$?; \
+		$(PYTEST) -m $$marker; rc=$$?; [ $$rc -eq 0 ] || $(SAY_HANG); \
 		if [ $$rc -eq 5 ]; then echo "== no test carries the marker $$marker"; \
 		elif [ $$rc -ne 0 ]; then failed="$$failed $$marker"; fi; \
 	done; \

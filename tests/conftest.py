@@ -56,27 +56,52 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                 item.add_marker(marker)
 
 
-#: Wall-clock bound on one test (setup, call and teardown) [s], past which the whole run stops
-#: with every thread's stack printed. pytest-timeout (300 s in pyproject.toml) fails a slow test
+#: A test's hard wall-clock bound (setup, call and teardown), as a multiple of its
+#: pytest-timeout bound (``timeout`` in pyproject.toml, or its ``@pytest.mark.timeout``); past
+#: it the whole run stops with every thread's stack printed. pytest-timeout fails a slow test
 #: gracefully, but only by a signal the main thread handles between Python instructions: a call
 #: blocked inside a C extension (libfranka's TCP reads retry on EINTR) never sees it, and CI then
 #: waits out its 90 minutes with nothing said. faulthandler's timer is a C thread: it prints and
 #: exits whatever the main thread is doing. Ours: twice the graceful bound.
-HARD_TIMEOUT_S = 600.0
+HARD_TIMEOUT_FACTOR = 2.0
+#: Where the stacks go: pytest captures the process's stderr while a test runs, and a process
+#: that exits loses what was captured, so they go to a file that the Makefile prints when pytest
+#: fails (``make test``). Emptied at the start of every session.
+HANG_STACKS = ROOT / "artifacts" / "hang-stacks.txt"
+_hang_file: Any = None
+
+
+def _graceful_timeout_s(item: pytest.Item) -> float:
+    marker = item.get_closest_marker("timeout")
+    if marker is not None and marker.args:
+        return float(marker.args[0])
+    return float(item.config.getini("timeout") or 300.0)
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
-    faulthandler.dump_traceback_later(HARD_TIMEOUT_S, exit=True, file=sys.__stderr__)
+    hard_s = HARD_TIMEOUT_FACTOR * _graceful_timeout_s(item)
+    if _hang_file is not None:
+        _hang_file.seek(0)
+        _hang_file.truncate()
+        _hang_file.write(f"{item.nodeid} ran past {hard_s:.0f} s: the stack of every thread\n")
+        _hang_file.flush()
+    faulthandler.dump_traceback_later(hard_s, exit=True, file=_hang_file or sys.__stderr__)
     try:
         yield
     finally:
         faulthandler.cancel_dump_traceback_later()
+        if _hang_file is not None:
+            _hang_file.seek(0)
+            _hang_file.truncate()
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     """Say the order's seed before the first test, also under ``-q``: a run that never ends
     (CI's time limit) has no summary, and the seed is what replays its order."""
+    global _hang_file
+    HANG_STACKS.parent.mkdir(exist_ok=True)
+    _hang_file = HANG_STACKS.open("w")
     config = session.config
     seed = config.getoption("randomly_seed", default=None)
     reporter = config.pluginmanager.get_plugin("terminalreporter")
