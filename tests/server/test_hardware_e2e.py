@@ -111,20 +111,25 @@ class Console:
         }
         self.ws.send(json.dumps(frame))
 
-    def hold(
-        self, axes: list[float], robot_s: float, hz: float = 60.0, wall_timeout_s: float = 30.0
+    def hold_until(
+        self,
+        axes: list[float],
+        done: Callable[[dict[str, Any]], bool],
+        what: str,
+        hz: float = 60.0,
+        wall_timeout_s: float = 30.0,
     ) -> None:
-        """Send ``axes`` at ``hz`` until the robot's clock (the states' ``t_s``) has run
-        ``robot_s``: franky-sim runs slower than real time, by how much depends on the machine's
-        load, so a hold timed on the wall clock drives the arm a varying distance."""
+        """Send ``axes`` at ``hz`` until the latest state satisfies ``done``.
+
+        Not for a fixed time: franky-sim runs slower than real time, by how much depends on the
+        machine's load, and the states' ``t_s`` is the run's measured (wall) time, so a timed
+        hold drives the arm a distance that varies with the load (6 mm in one CI run, 10 cm on
+        a quiet machine)."""
         wait_until(lambda: bool(self.states), "a state message")
-        t0_s = self.states[-1]["t_s"]
         wall_end = time.monotonic() + wall_timeout_s
-        while self.states[-1]["t_s"] - t0_s < robot_s:
+        while not done(self.states[-1]):
             if time.monotonic() > wall_end:
-                raise AssertionError(
-                    f"the robot's clock ran under {robot_s} s in {wall_timeout_s} s"
-                )
+                raise AssertionError(f"{what}: not within {wall_timeout_s} s of holding {axes}")
             self.send(axes)
             time.sleep(1.0 / hz)
 
@@ -219,13 +224,16 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
             assert {o["name"] for o in start["objects"]} == {p["name"] for p in run["layout"]}
             assert start["belief"]["objects"]
 
-            # One second of the robot's clock with the stick forward.
-            console.hold(FORWARD, robot_s=1.0)
+            # The stick held forward until the arm is 3 cm forward (``ee`` is the pose of
+            # franky-sim's measured joints): it drives forward, and only forward.
+            x0_m = start["ee"][0]
+            console.hold_until(
+                FORWARD, lambda state: state["ee"][0] - x0_m > 0.03, "the arm 3 cm forward"
+            )
             moved = console.applied()
             dx, dy, dz = (e - s for e, s in zip(moved["ee"], start["ee"], strict=True))
-            # The franky-sim arm drove forward (``ee`` is the pose of its measured joints).
-            assert dx > 0.02, (start["ee"], moved["ee"])
-            assert abs(dy) < 0.02 and abs(dz) < 0.02, (dx, dy, dz)
+            assert dx > 0.03, (start["ee"], moved["ee"])
+            assert abs(dy) < 0.3 * dx and abs(dz) < 0.3 * dx, (dx, dy, dz)
 
             # Three presses of LB, each a press and a release: the pad setpoint goes down by
             # three steps, and the lower setpoint reaches the Arduino as lower volts.
@@ -272,7 +280,10 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
         assert api.post(f"/api/runs/{second.json()['id']}/abort").json()["status"] == "aborted"
 
     with sqlite3.connect(data_dir / "riso.sqlite3") as db:
-        (n_samples,) = db.execute(
-            "SELECT count(*) FROM samples WHERE run_id = ?", (run["id"],)
+        n_samples, first_tick, last_tick = db.execute(
+            "SELECT count(*), min(tick), max(tick) FROM samples WHERE run_id = ?", (run["id"],)
         ).fetchone()
-    assert n_samples > 100
+    # Every tick of the run is logged, none missing: at 100 Hz the run (the drive, three
+    # bumper presses, the finish) lasts well over half a second.
+    assert n_samples == last_tick - first_tick + 1, (n_samples, first_tick, last_tick)
+    assert n_samples > 50
