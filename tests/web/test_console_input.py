@@ -103,6 +103,7 @@ def test_a_held_stick_reaches_the_server_on_its_own_clock_while_the_view_renders
     (a frame every 50 ms, five per watchdog timeout) and ten frames per drawn frame.
     """
     _open_with_view(page, live_server, run)
+    start_x_m = state(live_server, run)["ee"][0]
     page.evaluate("window.__pad.axes[1] = -1")
     time.sleep(0.5)
     loop = live_server.ctx.loop
@@ -139,8 +140,10 @@ def test_a_held_stick_reaches_the_server_on_its_own_clock_while_the_view_renders
     assert shown["hz"] == pytest.approx(recent_hz, rel=0.3), (shown, recent_hz, windows)
     says_slow = "input sent at" in shown["warning"]
     assert says_slow == (shown["hz"] < 0.9 * SEND_HZ), shown
+    # Forward by distance, not by the speed at the end: after three windows (12 s, a loaded
+    # machine) the arm has reached the workspace's front edge and stands there.
     moved = state(live_server, run)
-    assert moved["velocity"][0] > 0.05, "the held stick must drive the arm forward"
+    assert moved["ee"][0] - start_x_m > 0.05, (start_x_m, moved["ee"])
 
 
 def test_three_80ms_bumper_taps_are_three_pressure_steps(
@@ -246,7 +249,14 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
     held = [i for i, r in enumerate(ticks) if unpack_f32(r.buttons)[button] >= 0.5]
     assert held, "the server never saw the trigger held"
     first, last = held[0], held[-1]
-    assert held == list(range(first, last + 1)), "the held trigger had gaps at the server"
+    # A tick inside the hold without the trigger is a tick whose input had gone stale: no frame
+    # for the watchdog's 250 ms, so the loop held the arm and the grip (a starved machine: one CI
+    # run lost 1 tick of 88 so). Input tied to drawing leaves most of the hold stale: at its
+    # 0.6-2.6 frames/s each frame keeps at most 24 ticks fresh, so at most 62 of 100 are held.
+    span = last - first + 1
+    assert len(held) >= 0.8 * span, (
+        f"the server saw the trigger on {len(held)} of the hold's {span} ticks"
+    )
     period_s = live_server.ctx.loop.period_s
     held_s = ticks[last + 1].t_s - ticks[first].t_s
     worst_dt_s = max(r.loop_dt_s for r in ticks[first : last + 2])
@@ -255,8 +265,9 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
     assert held_s == pytest.approx(held_ms / 1000.0, abs=3 / SEND_HZ + worst_dt_s), (
         f"the server saw a {held_s * 1e3:.0f} ms hold; the page held {held_ms:.0f} ms"
     )
+    # Only held ticks change the force: a stale tick holds it.
     expected_n = sum(
-        FORCE_RATE_NPS * min(max(r.loop_dt_s, 0.0), 5 * period_s) for r in ticks[first : last + 1]
+        FORCE_RATE_NPS * min(max(ticks[i].loop_dt_s, 0.0), 5 * period_s) for i in held
     )
     change_n = (ticks[last].force_n - ticks[first - 1].force_n) * sign
     assert change_n == pytest.approx(expected_n, abs=1e-3), (
