@@ -15,8 +15,8 @@ import faulthandler
 import logging
 import os
 import socket
-import sys
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -212,7 +212,9 @@ def _home_franky_sim(host: str) -> None:
     robot.relative_dynamics_factor = 0.3
     # Asynchronous, and every wait below bounded: a blocking franky call waits inside libfranka,
     # where no test timeout reaches it, so a stalled simulator would hang the whole run.
-    robot.move(franky.JointMotion(franky.JointState(list(FRANKY_SIM_START_Q_RAD))), asynchronous=True)
+    robot.move(
+        franky.JointMotion(franky.JointState(list(FRANKY_SIM_START_Q_RAD))), asynchronous=True
+    )
     deadline = time.monotonic() + HOMING_WALL_S
     while True:
         state = robot.state

@@ -25,7 +25,6 @@ import signal
 import socket
 import sqlite3
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -111,40 +110,11 @@ class Served:
 
 
 def _serve(data_dir: Path) -> Served:
-    port, view_port, viser_port = _free_port(), _free_port(), _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RISO_")}
-    env.update(RISO_DATA_DIR=str(data_dir), RISO_ADMIN_TOKEN=ADMIN_TOKEN)
-    log_path = data_dir / f"serve-{port}.log"
-    riso = Path(sys.executable).parent / "riso"
-    with log_path.open("wb") as out:
-        process = subprocess.Popen(
-            [
-                str(riso),
-                "serve",
-                "--port",
-                str(port),
-                "--view-port",
-                str(view_port),
-                "--viser-port",
-                str(viser_port),
-            ],
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    base_url = f"http://127.0.0.1:{port}"
-    api = httpx.Client(base_url=base_url, headers=AUTH, timeout=30.0)
-    deadline_s = time.monotonic() + 60.0
-    while True:
-        if process.poll() is not None:
-            raise AssertionError(f"riso serve exited: {log_path.read_text(errors='replace')}")
-        with contextlib.suppress(httpx.TransportError):
-            if api.get("/api/health").status_code == 200:
-                return Served(process, base_url, api, log_path)
-        if time.monotonic() > deadline_s:
-            process.kill()
-            raise AssertionError("riso serve did not answer /api/health within 60 s")
-        time.sleep(0.1)
+    """``riso serve`` on free ports, its log beside its data (``tests.server.processes.serve``,
+    imported here because that module imports this one's ``Served`` and ``Operator``)."""
+    from tests.server.processes import serve
+
+    return serve(data_dir, log_dir=data_dir)
 
 
 @dataclass

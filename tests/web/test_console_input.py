@@ -266,9 +266,7 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
         f"the server saw a {held_s * 1e3:.0f} ms hold; the page held {held_ms:.0f} ms"
     )
     # Only held ticks change the force: a stale tick holds it.
-    expected_n = sum(
-        FORCE_RATE_NPS * min(max(ticks[i].loop_dt_s, 0.0), 5 * period_s) for i in held
-    )
+    expected_n = sum(FORCE_RATE_NPS * min(max(ticks[i].loop_dt_s, 0.0), 5 * period_s) for i in held)
     change_n = (ticks[last].force_n - ticks[first - 1].force_n) * sign
     assert change_n == pytest.approx(expected_n, abs=1e-3), (
         f"force changed {change_n:.2f} N over {len(held)} held ticks (expected {expected_n:.2f})"
