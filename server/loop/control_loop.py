@@ -21,6 +21,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from riso_control.controller import ControllerConfig
 from riso_control.input_mapping import GamepadSnapshot
 from riso_control.station import Station, StationTick
 from server.db.sample_writer import SampleWriter
@@ -94,6 +95,8 @@ class LoopView:
     station: str = ""
     #: The tick's time on the run's clock [s] (as stored in its sample) while recording.
     run_t_s: float | None = None
+    #: The configuration of the controller that computed the tick (frozen; shared, not copied).
+    controller: ControllerConfig | None = None
 
 
 @dataclass
@@ -590,6 +593,7 @@ class ControlLoop:
             alerts=self.writer.alerts,
             station=self.station_name,
             run_t_s=run_t_s,
+            controller=self.station.controller.config,
         )
         for listener in self.listeners:
             listener(self._view)

@@ -703,11 +703,20 @@ class Viewer:
         status = f"**Live** · run {run if run is not None else '-'} · {frame.run_status}"
         return record, tuple(getattr(frame, "objects", ())), status
 
+    def live_pad_hover_m(self) -> float | None:
+        """Where the loop's controller aims a pad above an object [m], if its frame says."""
+        frame = self.source()
+        value = getattr(frame, "pad_hover_m", None)
+        return None if value is None else float(value)
+
     def frame(self, wall_dt_s: float = 0.0) -> None:
         """One writer-thread frame: the live scene once, then each client's own state."""
         record, views, status = self.live_state()
         if record is not None:
-            scene = self._labels(build_scene(record, views, self.catalog, self.config), self)
+            scene = build_scene(
+                record, views, self.catalog, self.config, pad_hover_m=self.live_pad_hover_m()
+            )
+            scene = self._labels(scene, self)
             q = np.asarray(record.q_rad, dtype=np.float64)
             width = float(record.gripper_width_m)
             self.live.apply(scene, q, width)
@@ -733,7 +742,8 @@ class Viewer:
             recorded = clock.run
             i = clock.index
             state = recorded.state_at(i)
-            scene = build_scene(state, recorded.objects_at(i), self.catalog, self.config)
+            scene = build_scene(state, recorded.objects_at(i), self.catalog, self.config,
+                                pad_hover_m=recorded.pad_hover_m)  # fmt: skip
             scene = self._labels(scene, view)
             q = np.asarray(state.q_rad, dtype=np.float64)
             view.replay_nodes.apply(scene, q, float(state.gripper_width_m),

@@ -47,12 +47,16 @@ class ViewerFrame:
         objects: every object as the loop reports it (held ones follow the gripper).
         run_id: the run on the loop, if any.
         run_status: ``idle``, ``ready``, ``running`` or ``finished``.
+        pad_hover_m: where the loop's controller aims a pad above an object [m] (its
+            configuration's ``pad_hover_m``), so that the view draws the target it aims at;
+            ``None`` when the loop did not say.
     """
 
     record: TickRecord | None
     objects: tuple[ObjectView, ...]
     run_id: int | None
     run_status: str
+    pad_hover_m: float | None = None
 
 
 class FrameSlot:
@@ -111,11 +115,13 @@ class FrameSlot:
 def frame_from_view(view: Any) -> ViewerFrame:
     """A :class:`ViewerFrame` from a ``server.loop.control_loop.LoopView``."""
     tick = getattr(view, "tick", None)
+    controller = getattr(view, "controller", None)
     return ViewerFrame(
         record=tick.record if tick is not None else None,
         objects=tuple(getattr(view, "objects", ())),
         run_id=getattr(view, "run_id", None),
         run_status=str(getattr(view, "run_status", "idle")),
+        pad_hover_m=None if controller is None else float(controller.pad_hover_m),
     )
 
 

@@ -9,8 +9,10 @@ The samples-to-records part is pure (unit-tested without a database or a browser
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -78,6 +80,9 @@ class RecordedRun:
     pads: kinematics.PadGeometry = field(default_factory=kinematics.PadGeometry)
     #: The run's condition, which every replayed record carries.
     mode: Mode = "human"
+    #: Where the run's controller aimed a pad above an object [m] (its configuration in the
+    #: run's provenance); ``None`` for a run recorded without one (the view's default then).
+    pad_hover_m: float | None = None
     t_s: FloatArray = field(init=False)
     trial_index: npt.NDArray[np.int64] = field(init=False)
 
@@ -308,7 +313,25 @@ def load_recorded_run(
             run_id=run_id,
             samples=samples,
             mode="shared" if run.condition == "shared" else "human",
+            pad_hover_m=_recorded_pad_hover_m(run.provenance, run.condition),
             layout=tuple(layout),
             events=events,
             trials=trials,
         )
+
+
+def _recorded_pad_hover_m(provenance: Any, condition: str) -> float | None:
+    """The ``pad_hover_m`` of the controller a run's provenance records for its condition.
+
+    ``None`` when the run has no provenance (recorded before it was kept) or the value is
+    missing or not a finite number in [0, 0.05] m (the range ``ControllerConfig`` accepts).
+    """
+    if not isinstance(provenance, dict):
+        return None
+    controller = provenance.get("controller")
+    config = controller.get(condition) if isinstance(controller, dict) else None
+    value = config.get("pad_hover_m") if isinstance(config, dict) else None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    hover_m = float(value)
+    return hover_m if math.isfinite(hover_m) and 0.0 <= hover_m <= 0.05 else None

@@ -224,10 +224,9 @@ class SceneConfig:
     hand: HandParams = HandParams()
     pad: PadParams = PadParams()
     pads: kinematics.PadGeometry = kinematics.PadGeometry()
-    #: Where a pad's target is drawn above the object's top face [m]: the controller's own
-    #: default (0, contact: the paper variant the shipped protocol's Shared condition runs), so
-    #: that the alignment line ends where the robot aims. A run of the conservative variant
-    #: (1 cm hover) is drawn 1 cm short: the records do not name the variant.
+    #: Where a pad's target is drawn above the object's top face [m] when the frame does not
+    #: say (:func:`build_scene`'s ``pad_hover_m``): the controller's own default (0, contact:
+    #: the paper variant the shipped protocol's Shared condition runs).
     pad_hover_m: float = ControllerConfig.pad_hover_m
     #: Arrows show the action's velocity [m/s] as the distance covered in this time [s].
     arrow_scale_s: float = 1.0
@@ -576,6 +575,8 @@ def build_scene(
     views: Sequence[ObjectView],
     catalog: Mapping[str, ObjectSpec],
     config: SceneConfig = SceneConfig(),
+    *,
+    pad_hover_m: float | None = None,
 ) -> Scene:
     """Everything drawn for one tick.
 
@@ -585,7 +586,12 @@ def build_scene(
             already follow the gripper.
         catalog: object specs by name, for their sizes.
         config: geometry and display settings.
+        pad_hover_m: how far above an object's top the controller that ran this tick aims a
+            pad [m] (its ``ControllerConfig.pad_hover_m``: 0 for the paper's Shared mode, 1 cm
+            for the conservative variant), so that the alignment line ends where that robot
+            aimed; default ``config.pad_hover_m``.
     """
+    hover_m = config.pad_hover_m if pad_hover_m is None else pad_hover_m
     q = np.asarray(tick.q_rad, dtype=np.float64)
     links, joints = arm_segments(q)
     tcp = kinematics.tcp_pose(q)
@@ -629,9 +635,7 @@ def build_scene(
         pads=pads,
         objects=objects,
         arrows=arrows,
-        alignment=alignment_line(
-            belief, names, tuple(tick.grasps), grasp_pos, views, config.pad_hover_m
-        ),
+        alignment=alignment_line(belief, names, tuple(tick.grasps), grasp_pos, views, hover_m),
         gauges=gauges,
         belief=BeliefTable(names, tuple(tick.grasps), belief),
         tcp_m=start,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import secrets
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,18 +13,20 @@ import sqlalchemy as sa
 
 from riso_control.backends.sim import SimBackend
 from riso_control.catalog import by_name
-from riso_control.controller import Controller, TickRecord
+from riso_control.controller import SHARED_VARIANTS, Controller, ControllerConfig, TickRecord
 from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
 from riso_control.scene import random_layout
 from riso_control.sim.world import Simulator
 from riso_control.station import Station
 from server.context import layout_to_json
-from server.db import models
+from server.db import crud, models
 from server.db.engine import make_engine, make_session_factory, upgrade_to_head
 from server.db.sample_writer import SampleWriter
+from server.loop.control_loop import LoopView
 from server.loop.recording import DbWorker, RunRecorder
 from server.viewer.app import make_viewer
-from server.viewer.replay import finished_run_ids, load_recorded_run
+from server.viewer.feed import frame_from_view
+from server.viewer.replay import _recorded_pad_hover_m, finished_run_ids, load_recorded_run
 from server.viewer.scene import build_scene
 from studies.protocol import load_protocol
 from tests.viewer.conftest import free_port
@@ -138,6 +141,58 @@ def test_replay_states_match_the_recorded_ticks(tmp_path: Path) -> None:
                                records[240].ee_m - records[160].ee_m, atol=1e-4)  # fmt: skip
     assert next(v for v in run.objects_at(299) if v.name == first).status == "in_bin"
     assert first not in run.state_at(200).objects
+
+
+def test_a_replay_draws_the_aim_of_the_controller_that_ran(tmp_path: Path) -> None:
+    """The run's provenance names its controller: a conservative run's pad target is drawn at
+    its 1 cm hover, a paper run's on the top face, a run without provenance at the default."""
+    sessions, run_id, _, info = _record_run(tmp_path)
+    catalog = by_name(info["specs"])  # type: ignore[arg-type]
+    assert load_recorded_run(sessions, run_id, catalog).pad_hover_m is None
+    protocol = load_protocol("riso-2023")
+    hover = SHARED_VARIANTS["conservative"]["pad_hover_m"]
+    assert isinstance(hover, float) and hover > 0.0
+    for variant, expected in (("conservative", hover), ("paper", 0.0)):
+        config = ControllerConfig.preset(variant)
+        with sessions.begin() as session:
+            crud.record_run_provenance(
+                session.get_one(models.Run, run_id), protocol, controller=config
+            )
+        run = load_recorded_run(sessions, run_id, catalog)
+        assert run.pad_hover_m == expected
+        # A tick whose most likely hypothesis is a pad: the line ends at that robot's aim.
+        state = run.state_at(100)
+        belief = np.full(state.belief.shape, 1e-3)
+        belief[0, 1] = 1.0
+        belief /= belief.sum()
+        views = run.objects_at(100)
+        scene = build_scene(replace(state, belief=belief), views, catalog,
+                            pad_hover_m=run.pad_hover_m)  # fmt: skip
+        assert scene.alignment is not None and scene.alignment.grasp == "soft_1"
+        top = next(v for v in views if v.name == state.objects[0])
+        assert scene.alignment.end_m[2] == pytest.approx(top.height_m + expected, abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    "provenance",
+    [None, [], {"controller": None}, {"controller": {"human": {"pad_hover_m": 0.01}}},
+     {"controller": {"shared": {"pad_hover_m": "0.01"}}},
+     {"controller": {"shared": {"pad_hover_m": True}}},
+     {"controller": {"shared": {"pad_hover_m": float("nan")}}},
+     {"controller": {"shared": {"pad_hover_m": 0.5}}}],
+)  # fmt: skip
+def test_a_provenance_without_a_usable_aim_gives_none(provenance: object) -> None:
+    assert _recorded_pad_hover_m(provenance, "shared") is None
+    assert (
+        _recorded_pad_hover_m({"controller": {"shared": {"pad_hover_m": 0.01}}}, "shared") == 0.01
+    )
+
+
+def test_the_live_frame_names_the_loops_controller_aim() -> None:
+    config = ControllerConfig.preset("conservative")
+    frame = frame_from_view(LoopView(None, 7, "running", 1, True, controller=config))
+    assert frame.pad_hover_m == config.pad_hover_m == SHARED_VARIANTS["conservative"]["pad_hover_m"]
+    assert frame_from_view(LoopView(None, None, "idle", -1, False)).pad_hover_m is None
 
 
 def test_a_clients_replay_runs_through_the_writers_request_queue(tmp_path: Path) -> None:

@@ -177,8 +177,8 @@ def test_alignment_line_from_top_grasp_frame_to_its_target() -> None:
     np.testing.assert_allclose(line.start_m, tcp[:3, 3])
     np.testing.assert_allclose(line.end_m[:2], views[0].centre_m[:2])
     # A soft grasp as the top hypothesis: the line starts at that pad and ends where the
-    # controller aims it, on the top face (contact) by default, 1 cm above it for a view set up
-    # for the conservative variant's hover.
+    # controller aims it, on the top face (contact) by default, 1 cm above it for a tick of the
+    # conservative variant (the frame or the replayed run names its controller's aim).
     belief = np.full((3, 3), 0.01)
     belief[1, 2] = 0.92
     line = build_scene(_state(belief=belief), views, CATALOG).alignment
@@ -189,11 +189,15 @@ def test_alignment_line_from_top_grasp_frame_to_its_target() -> None:
     assert line.end_m[2] == pytest.approx(views[1].height_m)
     hover = SHARED_VARIANTS["conservative"]["pad_hover_m"]
     assert isinstance(hover, float)
-    hovering = build_scene(
-        _state(belief=belief), views, CATALOG, SceneConfig(pad_hover_m=hover)
-    ).alignment
+    hovering = build_scene(_state(belief=belief), views, CATALOG, pad_hover_m=hover).alignment
     assert hovering is not None
     assert hovering.end_m[2] == pytest.approx(views[1].height_m + hover)
+    # The tick's own aim wins over the view's default; without one the default is drawn.
+    config = SceneConfig(pad_hover_m=hover)
+    own = build_scene(_state(belief=belief), views, CATALOG, config, pad_hover_m=0.0).alignment
+    assert own is not None and own.end_m[2] == pytest.approx(views[1].height_m)
+    default = build_scene(_state(belief=belief), views, CATALOG, config).alignment
+    assert default is not None and default.end_m[2] == pytest.approx(views[1].height_m + hover)
 
 
 def test_no_objects_no_alignment_and_empty_table() -> None:
