@@ -86,10 +86,14 @@ def _calibrate_operator(args: argparse.Namespace) -> int:
 
     from studies.calibration import Budget, calibrate, write_operator_model
 
+    # A count not given keeps Budget's default: the committed fit's.
+    given = {
+        "evaluations": args.budget,
+        "runs_per_eval": args.runs_per_eval,
+        "final_runs": args.final_runs,
+    }
     budget = Budget(
-        evaluations=args.budget,
-        runs_per_eval=args.runs_per_eval,
-        final_runs=args.final_runs,
+        **{name: value for name, value in given.items() if value is not None},
         max_sim_time_s=args.max_sim_time_s,
     )
     budget.validate()
@@ -197,10 +201,20 @@ def build_parser() -> argparse.ArgumentParser:
     calib.add_argument("--out", required=True, help="operator-model JSON file")
     calib.add_argument("--seed", type=int, default=1)
     calib.add_argument(
-        "--budget", type=int, default=16, help="candidate parameter sets to evaluate (default 16)"
+        "--budget",
+        type=int,
+        help="candidate parameter sets to evaluate (default: the committed fit's)",
     )
-    calib.add_argument("--runs-per-eval", type=int, default=4, help="Human runs per candidate")
-    calib.add_argument("--final-runs", type=int, default=8, help="runs of the reported fit")
+    calib.add_argument(
+        "--runs-per-eval",
+        type=int,
+        help="Human runs per candidate (default: the committed fit's)",
+    )
+    calib.add_argument(
+        "--final-runs",
+        type=int,
+        help="runs of the reported fit (default: the committed fit's)",
+    )
     calib.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
     calib.add_argument(
         "--max-sim-time-s",

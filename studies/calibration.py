@@ -101,12 +101,18 @@ SUCCESS_WEIGHT = 1.0
 
 @dataclass(frozen=True)
 class Budget:
-    """How much work the fit does: candidates evaluated, and runs per candidate."""
+    """How much work the fit does: candidates evaluated, and runs per candidate.
 
-    evaluations: int = 16
-    runs_per_eval: int = 4
+    The defaults are the committed fit's (``studies/riso_2023/operator_model.json``), so that
+    ``riso calibrate-operator --seed 1`` reproduces it: 308 whole Human runs, about 15 minutes
+    of two free cores (ours: six runs per candidate and 20 final runs, so that each object's
+    success is known in 5 % steps; more candidates helped little, see the README).
+    """
+
+    evaluations: int = 48
+    runs_per_eval: int = 6
     #: Runs for the final, reported evaluation of the chosen parameters.
-    final_runs: int = 8
+    final_runs: int = 20
     #: Cut every run short after this much simulated time [s] (None: the whole protocol). Only
     #: for quick checks of the machinery; a real fit runs whole runs.
     max_sim_time_s: float | None = None

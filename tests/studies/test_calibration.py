@@ -130,6 +130,16 @@ def test_the_protocol_uses_the_committed_fit() -> None:
     assert protocol.population() == Population.from_dict(doc["population"])
     assert load_population() == protocol.population()
     assert doc["condition"] == "human"
+    # The documented command (`riso calibrate-operator --seed 1`, default budget) is the one
+    # that made the committed file: whole runs, the default counts.
+    default = Budget()
+    assert doc["seed"] == 1
+    assert doc["budget"] == {
+        "evaluations": default.evaluations,
+        "runs_per_eval": default.runs_per_eval,
+        "final_runs": default.final_runs,
+        "max_sim_time_s": None,
+    }
 
 
 def test_committed_residuals_match_its_runs() -> None:
