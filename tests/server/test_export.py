@@ -22,7 +22,7 @@ from server.db.export import (
     iter_csv,
     iter_json,
 )
-from server.db.models import Sample, Trial
+from server.db.models import Participant, Sample, Trial
 from server.db.sample_writer import SAMPLE_COLUMNS
 from tests.server.helpers import add_study_tree, add_trial, sample_row
 
@@ -228,3 +228,20 @@ def test_csv_cells_that_a_spreadsheet_would_run_are_neutralised(
     for bad in ("=1+1", "+1", "-1", "@x", "\tx", "\rx"):
         assert formula_safe(bad) == "'" + bad
     assert formula_safe(-1.5) == -1.5 and formula_safe("P01") == "P01"
+
+
+@pytest.mark.parametrize("code", ['=cmd|"/c calc"!A1', "P,01", "NoneP01", "P\n01"])
+def test_a_samples_label_that_is_not_plain_text_is_written_as_the_generic_writer_writes_it(
+    session: Session, study: dict[str, int], code: str
+) -> None:
+    """The samples' fast path trusts only labels it checked: anything else is quoted,
+    neutralised or kept as it is, byte for byte as ``iter_csv`` writes it."""
+    participant = session.scalars(sa.select(Participant).limit(1)).one()
+    participant.code = code
+    session.flush()
+    columns = EXPORT_COLUMNS["samples"]
+    generic = iter_csv(export_rows(session, study_id=study["study_id"], kind="samples"), columns)
+    fast = b"".join(export_csv(session, study_id=study["study_id"], kind="samples"))
+    assert fast == b"".join(generic)
+    records = _csv_records([fast])
+    assert formula_safe(code) in {r["participant"] for r in records}
