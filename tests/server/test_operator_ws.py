@@ -209,6 +209,8 @@ def test_a_stick_held_forward_moves_the_end_effector_forward(
     start = operator.latest()
     assert start["run_status"] == "running" and start["mode"] == "human"
     n0 = len(operator.states)
+    stats = served.ctx.loop.stats
+    ticks0 = stats.ticks
     t0 = time.monotonic()
     operator.hold(FORWARD, 1.0)
     elapsed = time.monotonic() - t0
@@ -222,7 +224,13 @@ def test_a_stick_held_forward_moves_the_end_effector_forward(
     rate_hz = (len(operator.states) - n0) / elapsed
     assert rate_hz >= 30.0, rate_hz
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(operator.states[n0:])]
-    assert max(gaps) < 0.2
+    # No gap of the stream's own making: when the machine stalls the whole process (CI saw the
+    # loop start a tick 433 ms late, which the loop reports as an overrun), every reader waits
+    # alike, so a gap may exceed 0.2 s only by as much as the loop itself was late.
+    # (The loop's lateness of each tick since the hold began, two ticks of slack either way.)
+    during = tuple(stats.deviations_s)[-(stats.ticks - ticks0 + 2) :]
+    loop_late_s = max(max(during, default=0.0), 0.0)
+    assert max(gaps) < 0.2 + loop_late_s, (max(gaps), loop_late_s)
 
 
 @pytest.mark.parametrize(
