@@ -692,30 +692,27 @@ class Viewer:
             view.replay_nodes.remove()
             view.replay_nodes = None
 
-    def live_state(self) -> tuple[TickRecord | None, tuple[ObjectView, ...], str]:
-        """The loop's newest tick, its objects and a status line."""
+    def live_state(
+        self,
+    ) -> tuple[TickRecord | None, tuple[ObjectView, ...], str, float | None]:
+        """The loop's newest tick, its objects, a status line and where the loop's controller
+        aims a pad above an object [m] (``None`` when the frame does not say), all from one
+        read of the frame."""
         frame = self.source()
         if frame is None:
             # Nothing published yet (the loop has not ticked): draw the empty scene.
-            return None, (), "**Live** · waiting for the control loop"
+            return None, (), "**Live** · waiting for the control loop", None
         record = getattr(frame, "record", None)
         run = getattr(frame, "run_id", None)
         status = f"**Live** · run {run if run is not None else '-'} · {frame.run_status}"
-        return record, tuple(getattr(frame, "objects", ())), status
-
-    def live_pad_hover_m(self) -> float | None:
-        """Where the loop's controller aims a pad above an object [m], if its frame says."""
-        frame = self.source()
-        value = getattr(frame, "pad_hover_m", None)
-        return None if value is None else float(value)
+        views = tuple(getattr(frame, "objects", ()))
+        return record, views, status, getattr(frame, "pad_hover_m", None)
 
     def frame(self, wall_dt_s: float = 0.0) -> None:
         """One writer-thread frame: the live scene once, then each client's own state."""
-        record, views, status = self.live_state()
+        record, views, status, pad_hover_m = self.live_state()
         if record is not None:
-            scene = build_scene(
-                record, views, self.catalog, self.config, pad_hover_m=self.live_pad_hover_m()
-            )
+            scene = build_scene(record, views, self.catalog, self.config, pad_hover_m=pad_hover_m)
             scene = self._labels(scene, self)
             q = np.asarray(record.q_rad, dtype=np.float64)
             width = float(record.gripper_width_m)

@@ -229,7 +229,7 @@ def test_a_stick_held_forward_moves_the_end_effector_forward(
     # alike, so a gap may exceed 0.2 s only by as much as the loop itself was late.
     # (The loop's lateness of each tick since the hold began, two ticks of slack either way.)
     during = tuple(stats.deviations_s)[-(stats.ticks - ticks0 + 2) :]
-    loop_late_s = max(max(during, default=0.0), 0.0)
+    loop_late_s = max([0.0, *during])
     assert max(gaps) < 0.2 + loop_late_s, (max(gaps), loop_late_s)
 
 
