@@ -10,11 +10,12 @@ z, and the joint position and velocity limits.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
+from riso_control._jit import kernel
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -40,39 +41,55 @@ HAND_YAW_RAD = -math.pi / 4
 _CA = np.cos(_DH_ALPHA_RAD)
 _SA = np.sin(_DH_ALPHA_RAD)
 _LINK_TEMPLATE = np.zeros((8, 4, 4))
+_LINK_TEMPLATE[:, 0, 0] = 1.0  # θ = 0 for the flange (frame 8), which has no joint
 _LINK_TEMPLATE[:, 0, 3] = _DH_A_M
+_LINK_TEMPLATE[:, 1, 1] = _CA
 _LINK_TEMPLATE[:, 1, 2] = -_SA
 _LINK_TEMPLATE[:, 1, 3] = -_SA * _DH_D_M
+_LINK_TEMPLATE[:, 2, 1] = _SA
 _LINK_TEMPLATE[:, 2, 2] = _CA
 _LINK_TEMPLATE[:, 2, 3] = _CA * _DH_D_M
 _LINK_TEMPLATE[:, 3, 3] = 1.0
-_CA_SA = np.stack([_CA, _SA], axis=1)
-# The flange (frame 8) has no joint: its link transform is the θ = 0 one, filled in here with
-# the numbers the general formula gives (signed zeros included), so that only the 7 joints are
-# computed per call.
-_LINK_TEMPLATE[7, 0, 0] = math.cos(0.0)
-_LINK_TEMPLATE[7, 0, 1] = -math.sin(0.0)
-_LINK_TEMPLATE[7, 1:3, 0] = 0.0 * _CA_SA[7]
-_LINK_TEMPLATE[7, 1:3, 1] = 1.0 * _CA_SA[7]
-_CA_SA_JOINTS = _CA_SA[:7]
 
 
-def _link_transforms(q: FloatArray) -> FloatArray:
-    """shape (8, 4, 4): T_{i-1,i} for the 7 joints and the flange, modified DH.
+@kernel("void(f8[:, :], f8[:, :], f8[:, :])")
+def _mat4_into(a: FloatArray, b: FloatArray, out: FloatArray) -> None:  # pragma: no cover
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for m in range(4):
+                s += a[i, m] * b[m, j]
+            out[i, j] = s
 
-    T = RotX(α)·TransX(a)·RotZ(θ)·TransZ(d) (Craig, Introduction to Robotics, Eq. 3.6); only the
-    upper-left 3×2 block depends on θ.
+
+@kernel("Tuple((f8[:, :, ::1], f8[:, ::1]))(f8[:], f8[:, :, ::1], f8[:, ::1])")
+def _chain(
+    q: FloatArray, template: FloatArray, flange_to_tcp_: FloatArray
+) -> tuple[FloatArray, FloatArray]:  # pragma: no cover
+    """Frames 1..7 and the flange in the base frame, shape (8, 4, 4), and the TCP pose (4, 4).
+
+    Link i is T = RotX(α)·TransX(a)·RotZ(θ)·TransZ(d) (modified DH; Craig, Introduction to
+    Robotics, Eq. 3.6): only its upper-left 3×2 block depends on θ.
     """
-    ct = np.cos(q)
-    st = np.sin(q)
-    t = _LINK_TEMPLATE.copy()
-    t[:7, 0, 0] = ct
-    # The exact operations (negation, products) write straight into their blocks: no temporary
-    # and no second copy per block.
-    np.negative(st, out=t[:7, 0, 1])
-    np.multiply(st[:, np.newaxis], _CA_SA_JOINTS, out=t[:7, 1:3, 0])
-    np.multiply(ct[:, np.newaxis], _CA_SA_JOINTS, out=t[:7, 1:3, 1])
-    return t
+    links = template.copy()
+    for i in range(7):
+        ct = math.cos(q[i])
+        st = math.sin(q[i])
+        ca = template[i, 2, 2]
+        sa = template[i, 2, 1]
+        links[i, 0, 0] = ct
+        links[i, 0, 1] = -st
+        links[i, 1, 0] = st * ca
+        links[i, 1, 1] = ct * ca
+        links[i, 2, 0] = st * sa
+        links[i, 2, 1] = ct * sa
+    out = np.empty((8, 4, 4))
+    out[0] = links[0]
+    for i in range(1, 8):
+        _mat4_into(out[i - 1], links[i], out[i])
+    tcp = np.empty((4, 4))
+    _mat4_into(out[7], flange_to_tcp_, tcp)
+    return out, tcp
 
 
 def _check_q(q: npt.ArrayLike) -> FloatArray:
@@ -90,18 +107,7 @@ def frames(q: npt.ArrayLike) -> FloatArray:
 
 
 def _frames(q: FloatArray) -> FloatArray:
-    links = _link_transforms(q)
-    out = np.empty((8, 4, 4))
-    out[0] = links[0]
-    prev = out[0]
-    # np.dot rather than np.matmul (or @) throughout the per-tick kinematics: both hand a 2-D
-    # float64 product to the same BLAS routine (gemm, or gemv for a vector), so the numbers are
-    # identical, and np.dot's dispatch costs well under half of the matmul ufunc's on these sizes.
-    for i in range(1, 8):
-        frame = out[i]
-        np.dot(prev, links[i], out=frame)
-        prev = frame
-    return out
+    return _chain(q, _LINK_TEMPLATE, _FLANGE_TO_TCP)[0]
 
 
 def forward_kinematics(q: npt.ArrayLike) -> FloatArray:
@@ -110,24 +116,21 @@ def forward_kinematics(q: npt.ArrayLike) -> FloatArray:
     return result
 
 
-def _jacobian_from_frames(f: FloatArray, point: FloatArray) -> FloatArray:
+@kernel("f8[:, ::1](f8[:, :, :], f8[:])")
+def _jacobian_from_frames(f: FloatArray, point: FloatArray) -> FloatArray:  # pragma: no cover
     # In modified DH, joint i turns about the z axis of frame i: column i is [z_i × r_i; z_i]
-    # with r_i from the joint's origin to the point. Plain floats: on (7, 3) arrays numpy's
-    # per-call overhead (np.cross most of all) costs more than the arithmetic, and every
-    # operation here is elementwise, so the numbers are the vectorised form's, bit for bit.
-    px, py, pz = point.tolist()
-    axes = f[:7, :3, 2].tolist()
-    vx: list[float] = []
-    vy: list[float] = []
-    vz: list[float] = []
-    for (z0, z1, z2), (o0, o1, o2) in zip(axes, f[:7, :3, 3].tolist(), strict=True):
-        r0, r1, r2 = px - o0, py - o1, pz - o2
-        vx.append(z1 * r2 - z2 * r1)
-        vy.append(z2 * r0 - z0 * r2)
-        vz.append(z0 * r1 - z1 * r0)
+    # with r_i from the joint's origin to the point.
+    px, py, pz = point[0], point[1], point[2]
     jac = np.empty((6, 7))
-    jac[:3] = (vx, vy, vz)
-    jac[3:] = f[:7, :3, 2].T
+    for i in range(7):
+        z0, z1, z2 = f[i, 0, 2], f[i, 1, 2], f[i, 2, 2]
+        r0, r1, r2 = px - f[i, 0, 3], py - f[i, 1, 3], pz - f[i, 2, 3]
+        jac[0, i] = z1 * r2 - z2 * r1
+        jac[1, i] = z2 * r0 - z0 * r2
+        jac[2, i] = z0 * r1 - z1 * r0
+        jac[3, i] = z0
+        jac[4, i] = z1
+        jac[5, i] = z2
     return jac
 
 
@@ -165,8 +168,7 @@ class PadGeometry:
 
 def tcp_pose(q: npt.ArrayLike) -> FloatArray:
     """Pose of the Franka Hand TCP in the base frame, shape (4, 4)."""
-    result: FloatArray = np.dot(_frames(_check_q(q))[7], _FLANGE_TO_TCP)
-    return result
+    return _chain(_check_q(q), _LINK_TEMPLATE, _FLANGE_TO_TCP)[1]
 
 
 def grasp_frame_positions(
@@ -177,38 +179,43 @@ def grasp_frame_positions(
     The rigid frame is the TCP; pad k sits beside finger k (+y for soft_1, −y for soft_2) and so
     moves outward as the fingers open.
     """
-    # Plain floats: on 3-vectors numpy's per-call overhead is most of the cost. Every operation
-    # is elementwise, so the numbers are the same as the vectorised form's, bit for bit.
-    (_, yx, zx, ox), (_, yy, zy, oy), (_, yz, zz, oz) = tcp[:3].tolist()
-    half_span_m = 0.5 * width_m + pads.lateral_m
-    lx, ly, lz = half_span_m * yx, half_span_m * yy, half_span_m * yz
-    # z of the TCP points out of the hand, toward the table when the hand looks down.
-    below_m = pads.below_tips_m
-    bx, by, bz = ox + below_m * zx, oy + below_m * zy, oz + below_m * zz
-    flat = [ox, oy, oz]
-    for k in range(pads.count):
-        flat += (bx + lx, by + ly, bz + lz) if k % 2 == 0 else (bx - lx, by - ly, bz - lz)
-    # One flat array reshaped: numpy builds it from a flat list in about half the time.
-    return np.array(flat).reshape(1 + pads.count, 3)
+    return _grasp_frames(tcp, float(width_m), pads.lateral_m, pads.below_tips_m, pads.count)
 
 
-def rotation_error(r_now: FloatArray, r_goal: FloatArray) -> FloatArray:
+@kernel("f8[:, ::1](f8[:, :], f8, f8, f8, i8)")
+def _grasp_frames(
+    tcp: FloatArray, width_m: float, lateral_m: float, below_m: float, count: int
+) -> FloatArray:  # pragma: no cover
+    out = np.empty((1 + count, 3))
+    half_span_m = 0.5 * width_m + lateral_m
+    for j in range(3):
+        origin = tcp[j, 3]
+        out[0, j] = origin
+        # z of the TCP points out of the hand, toward the table when the hand looks down; y
+        # is the fingers' opening axis.
+        below = origin + below_m * tcp[j, 2]
+        lateral = half_span_m * tcp[j, 1]
+        for k in range(count):
+            out[1 + k, j] = below + lateral if k % 2 == 0 else below - lateral
+    return out
+
+
+@kernel("f8[::1](f8[:, :], f8[:, :])")
+def rotation_error(r_now: FloatArray, r_goal: FloatArray) -> FloatArray:  # pragma: no cover
     """Small-angle orientation error [rad] about base axes that turns ``r_now`` toward ``r_goal``.
 
-    e = ½ Σ_i r_now[:, i] × r_goal[:, i], written out component by component.
+    e = ½ Σ_i r_now[:, i] × r_goal[:, i], written out component by component. Both (3, 3).
     """
-    # Row by row, each row pair one BLAS dot product (ndarray.dot is np.dot, with less
-    # dispatch), then plain float arithmetic: the same operations as filling an array and
-    # halving it.
-    a0, a1, a2 = r_now
-    b0, b1, b2 = r_goal
-    return np.array(
-        (
-            (a1.dot(b2) - a2.dot(b1)) * 0.5,
-            (a2.dot(b0) - a0.dot(b2)) * 0.5,
-            (a0.dot(b1) - a1.dot(b0)) * 0.5,
-        )
-    )
+    e = np.zeros(3)
+    for i in range(3):
+        a0, a1, a2 = r_now[0, i], r_now[1, i], r_now[2, i]
+        b0, b1, b2 = r_goal[0, i], r_goal[1, i], r_goal[2, i]
+        e[0] += a1 * b2 - a2 * b1
+        e[1] += a2 * b0 - a0 * b2
+        e[2] += a0 * b1 - a1 * b0
+    for j in range(3):
+        e[j] *= 0.5
+    return e
 
 
 @dataclass(frozen=True)
@@ -235,9 +242,7 @@ def tcp_jacobian(q: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
 def tcp_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The link frames (8, 4, 4) and the TCP pose (4, 4) for a (7,) float64 array the caller
     vouches for; keep the frames to get the Jacobian later without redoing the chain."""
-    f = _frames(q)
-    tcp: FloatArray = np.dot(f[7], _FLANGE_TO_TCP)
-    return f, tcp
+    return _chain(q, _LINK_TEMPLATE, _FLANGE_TO_TCP)
 
 
 def tcp_jacobian_from_frames(frames_: FloatArray, tcp: FloatArray) -> FloatArray:
@@ -263,58 +268,120 @@ def dls_ik(
         jac: shape (6, 7), the Jacobian of the point the twist refers to.
         twist: shape (6,), [v (m/s); ω (rad/s)], base frame.
         dt_s: control period [s].
+
+    Raises:
+        numpy.linalg.LinAlgError: when J W Jᵀ + λ² I is singular (possible only with zero damping).
     """
-    margin = config.limit_margin_rad
-    # How far each joint may move either way [rad]; the limit on the step below reuses them.
-    to_min = Q_MIN_RAD - q
-    to_max = Q_MAX_RAD - q
-    room = np.minimum(q - Q_MIN_RAD, to_max)
-    weights = np.minimum(np.maximum(room / margin, 0.05), 1.0)
-    # Null-space drift toward the home posture keeps the elbow away from the limits:
-    # dq = dq0 + W Jᵀ (J W Jᵀ + λ² I)⁻¹ (v − J dq0), one linear solve and no explicit inverse.
-    # Bounded so that far from home the drift stays gentle (it only ever moves the elbow).
-    # (np.minimum/np.maximum rather than np.clip, and the diagonal through a strided view rather
-    # than fancy indexing: the same numbers at a fraction of the call overhead on these sizes.)
-    drift = np.minimum(np.maximum(config.posture_gain * (Q_HOME_RAD - q), -0.2), 0.2)
-    dq0 = weights * drift
-    jac_t = jac.T
-    jjt = np.dot(jac * weights, jac_t)
-    jjt.flat[::7] += config.damping**2
-    dq = dq0 + weights * np.dot(jac_t, _solve(jjt, twist - np.dot(jac, dq0)))
-    dq_max = DQ_MAX_RADPS * config.velocity_scale
-    scale = float(np.maximum.reduce(np.abs(dq) / dq_max))
-    if scale > 1.0:
-        dq /= scale
-    # Never step past a position limit.
-    result: FloatArray = np.minimum(np.maximum(dq, to_min / dt_s), to_max / dt_s)
-    return result
+    dq, solved = _dls_ik(
+        q,
+        jac,
+        twist,
+        float(dt_s),
+        config.damping,
+        config.limit_margin_rad,
+        config.velocity_scale,
+        config.posture_gain,
+    )
+    if not solved:
+        raise np.linalg.LinAlgError("damped least squares: J W Jᵀ + λ² I is singular")
+    return dq
+
+
+@kernel("Tuple((f8[::1], b1))(f8[:, ::1], f8[::1])")
+def _solve_spd(a: FloatArray, b: FloatArray) -> tuple[FloatArray, bool]:  # pragma: no cover
+    """x with a·x = b for a symmetric positive definite a (Cholesky, a = L·Lᵀ), and whether a
+    was positive definite; a and b are overwritten.
+
+    J W Jᵀ + λ² I is positive definite for any λ > 0, so that Cholesky needs no pivoting; a
+    pivot ≤ 0 (or NaN) means the system is singular, or not finite, and is reported as such.
+    """
+    n = b.shape[0]
+    for j in range(n):
+        d = a[j, j]
+        for k in range(j):
+            d -= a[j, k] * a[j, k]
+        if not d > 0.0:
+            return b, False
+        d = math.sqrt(d)
+        a[j, j] = d
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= a[i, k] * a[j, k]
+            a[i, j] = s / d
+    for i in range(n):  # L y = b
+        s = b[i]
+        for k in range(i):
+            s -= a[i, k] * b[k]
+        b[i] = s / a[i, i]
+    for i in range(n - 1, -1, -1):  # Lᵀ x = y
+        s = b[i]
+        for k in range(i + 1, n):
+            s -= a[k, i] * b[k]
+        b[i] = s / a[i, i]
+    return b, True
+
+
+@kernel("Tuple((f8[::1], b1))(f8[:], f8[:, :], f8[:], f8, f8, f8, f8, f8)")
+def _dls_ik(
+    q: FloatArray,
+    jac: FloatArray,
+    twist: FloatArray,
+    dt_s: float,
+    damping: float,
+    margin_rad: float,
+    velocity_scale: float,
+    posture_gain: float,
+) -> tuple[FloatArray, bool]:  # pragma: no cover
+    n = 7
+    weights = np.empty(n)
+    dq0 = np.empty(n)
+    for i in range(n):
+        # Joints within the margin of a limit are weighted down (never below 5 %).
+        room = min(q[i] - Q_MIN_RAD[i], Q_MAX_RAD[i] - q[i])
+        weights[i] = min(max(room / margin_rad, 0.05), 1.0)
+        # Null-space drift toward the home posture keeps the elbow away from the limits,
+        # bounded so that far from home it stays gentle (it only ever moves the elbow).
+        drift = min(max(posture_gain * (Q_HOME_RAD[i] - q[i]), -0.2), 0.2)
+        dq0[i] = weights[i] * drift
+    # dq = dq0 + W Jᵀ (J W Jᵀ + λ² I)⁻¹ (v − J dq0): one linear solve, no explicit inverse.
+    a = np.empty((6, 6))
+    b = np.empty(6)
+    for r in range(6):
+        s = 0.0
+        for c in range(n):
+            s += jac[r, c] * dq0[c]
+        b[r] = twist[r] - s
+        for c in range(6):
+            s = 0.0
+            for m in range(n):
+                s += jac[r, m] * weights[m] * jac[c, m]
+            a[r, c] = s
+        a[r, r] += damping * damping
+    x, solved = _solve_spd(a, b)
+    dq = np.empty(n)
+    scale = 0.0
+    for i in range(n):
+        s = 0.0
+        for r in range(6):
+            s += jac[r, i] * x[r]
+        dq[i] = dq0[i] + weights[i] * s
+        scale = max(scale, abs(dq[i]) / (DQ_MAX_RADPS[i] * velocity_scale))
+    for i in range(n):
+        if scale > 1.0:
+            dq[i] /= scale  # keeps the direction
+        # Never step past a position limit.
+        dq[i] = min(max(dq[i], (Q_MIN_RAD[i] - q[i]) / dt_s), (Q_MAX_RAD[i] - q[i]) / dt_s)
+    return dq, solved
 
 
 def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
-    """x with a·x = b, for a (6, 6) symmetric positive definite a and a (6,) b.
+    """x with a·x = b for a (6, 6) symmetric positive definite a and a (6,) b, as the IK solves it.
 
-    The LAPACK routine ``np.linalg.solve`` itself calls (LU with partial pivoting, ``gesv``),
-    without its argument checks and error-state handling, which cost several times the
-    solve on a 6×6 system: the same numbers, bit for bit. A result that is not finite (a
-    singular ``a``, possible only with zero damping, or a non-finite ``b``) is redone by
-    ``np.linalg.solve``, so that a singular system still raises ``LinAlgError`` as it did.
+    Raises:
+        numpy.linalg.LinAlgError: when a is singular (or not positive definite).
     """
-    if _SOLVE1 is not None:
-        x: FloatArray = _SOLVE1(a, b, signature="dd->d")
-        # One sum tells whether all six are finite (NaN and inf propagate through it).
-        if math.isfinite(float(np.add.reduce(x))):
-            return x
-    return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
-
-
-def _gesv_gufunc() -> Callable[..., FloatArray] | None:
-    # A private numpy module (in numpy 1.x and 2.x alike): fall back to the public function
-    # should a future numpy move it.
-    try:
-        from numpy.linalg import _umath_linalg
-    except ImportError:  # pragma: no cover - depends on the numpy version
-        return None
-    return getattr(_umath_linalg, "solve1", None)
-
-
-_SOLVE1 = _gesv_gufunc()
+    x, solved = _solve_spd(np.array(a, dtype=np.float64), np.array(b, dtype=np.float64))
+    if not solved:
+        raise np.linalg.LinAlgError("the system is singular or not positive definite")
+    return x

@@ -207,12 +207,16 @@ def test_pads_move_apart_as_the_fingers_open(q: FloatArray, width: float, more: 
 
 @FAST
 @given(near_home(), hnp.arrays(np.float64, (6,), elements=st.floats(-0.3, 0.3)))
-def test_ik_solve_is_numpy_solve_bit_for_bit(q: FloatArray, rhs: FloatArray) -> None:
-    """The IK's direct call into LAPACK gives exactly np.linalg.solve's numbers, so that the
-    pinned study does not depend on which of the two a numpy version lets it use."""
+def test_ik_solve_agrees_with_numpy_solve(q: FloatArray, rhs: FloatArray) -> None:
+    """The IK's own Cholesky solve gives np.linalg.solve's answer to rounding, and leaves its
+    arguments alone."""
     _, jac = kin.tcp_jacobian(q)
     jjt = jac @ jac.T + 1e-4 * np.eye(6)
-    assert np.array_equal(kin._solve(jjt, rhs), np.linalg.solve(jjt, rhs))
+    before = (jjt.copy(), rhs.copy())
+    x = kin._solve(jjt, rhs)
+    np.testing.assert_allclose(jjt @ x, rhs, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(x, np.linalg.solve(jjt, rhs), rtol=1e-8, atol=1e-10)
+    assert np.array_equal(jjt, before[0]) and np.array_equal(rhs, before[1])
 
 
 @FAST

@@ -1,0 +1,35 @@
+"""Compiled kernels for the per-tick numerics (numba).
+
+The kinematics and the IK run several times per control tick, in the server's loop and in every
+simulated run of a study. On arrays of 3 to 8×4×4 numbers, numpy spends most of each call in its
+own dispatch, not in the arithmetic; a compiled loop over plain floats does the same arithmetic
+without it.
+
+Every kernel is compiled when its module is imported (an explicit signature), never at its first
+call: a real-time loop must not stall for a compiler in its first tick. The machine code is
+cached beside the source (numba's ``cache=True``; elsewhere when that is not writable), so only
+the first import on a machine pays for the compile.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+from numba import njit
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def kernel(signature: str) -> Callable[[F], F]:
+    """Compile a function for one signature (numba's notation, e.g. ``"f8(f8[:])"``).
+
+    ``error_model="numpy"``: a float division by zero gives inf or NaN as numpy does, rather
+    than raising, so that the callers' finiteness checks see what they saw before.
+    """
+
+    def compile_(fn: F) -> F:
+        # The dispatcher is called exactly as the function is: to its callers it is the function.
+        return cast(F, njit(signature, cache=True, nogil=True, error_model="numpy")(fn))
+
+    return compile_
