@@ -12,32 +12,15 @@ metres. Everything that can overflow is done in log space.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, Literal
+import math
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from riso_control._jit import kernel
+
 FloatArray = npt.NDArray[np.float64]
-
-
-def _c_einsum() -> Callable[..., Any]:
-    """The C routine ``np.einsum`` hands every unoptimised call to (``optimize=False``, its
-    default): the same computation, without the Python wrapper and its dispatch, which cost
-    as much as the contraction on these sizes. A private numpy name, in numpy 1.x and 2.x
-    alike; the public function stands in should a numpy version move it."""
-    import importlib
-
-    for module in ("numpy._core.multiarray", "numpy.core.multiarray"):  # numpy 2.x, 1.x
-        try:
-            routine: Callable[..., Any] = importlib.import_module(module).c_einsum
-        except (ImportError, AttributeError):  # pragma: no cover - depends on the numpy version
-            continue
-        return routine
-    return np.einsum  # pragma: no cover
-
-
-_einsum = _c_einsum()
 
 #: ``"mean"`` is the paper's Eq. 8 (belief-weighted sum over all hypotheses); ``"argmax"`` moves
 #: toward the single most likely hypothesis, as the lab's original code did.
@@ -134,18 +117,46 @@ def posterior_unchecked(
     The controller builds its own arrays with the right shapes every tick; the checks would cost
     as much as the maths.
     """
-    # ‖o−s‖² − ‖o−s'‖² = (s' − s)·(2o − s − s'): one contraction, no (N, G) distance temporaries.
-    step = next_grasp_pos - grasp_pos
-    mid = grasp_pos + next_grasp_pos
-    gain = _einsum("ogk,gk->og", 2.0 * targets - mid, step)
-    log_post = np.log(belief) + beta * gain
-    # Log-sum-exp: subtracting the maximum keeps exp() in range for any β. Hypotheses with zero
-    # prior stay at -inf and so at exactly zero.
-    # (The ufuncs' reduce, not the array methods: the same numbers, less dispatch per tick.)
-    log_post -= np.maximum.reduce(log_post, axis=None)
-    post: FloatArray = np.exp(log_post)
-    post /= np.add.reduce(post, axis=None)
-    return post
+    return _posterior(belief, targets, grasp_pos, next_grasp_pos, float(beta))
+
+
+@kernel("f8[:, ::1](f8[:, :], f8[:, :, :], f8[:, :], f8[:, :], f8)")
+def _posterior(
+    belief: FloatArray,
+    targets: FloatArray,
+    grasp_pos: FloatArray,
+    next_grasp_pos: FloatArray,
+    beta: float,
+) -> FloatArray:  # pragma: no cover
+    n_obj, n_grasp = belief.shape
+    log_post = np.empty((n_obj, n_grasp))
+    top = -math.inf
+    for o in range(n_obj):
+        for g in range(n_grasp):
+            # ‖o−s‖² − ‖o−s'‖² = (s' − s)·(2o − s − s'): no distances to square and subtract.
+            gain = 0.0
+            for k in range(3):
+                now, nxt = grasp_pos[g, k], next_grasp_pos[g, k]
+                gain += (2.0 * targets[o, g, k] - (now + nxt)) * (nxt - now)
+            b = belief[o, g]
+            # A hypothesis with zero prior stays at -inf and so at exactly zero.
+            log_b = math.log(b) if b > 0.0 else (-math.inf if b == 0.0 else math.nan)
+            value = log_b + beta * gain
+            log_post[o, g] = value
+            if value > top:
+                top = value
+    # Log-sum-exp: subtracting the maximum keeps exp() in range for any β. A NaN anywhere (or
+    # no finite hypothesis at all) leaves the whole result NaN, for the caller to refuse.
+    total = 0.0
+    for o in range(n_obj):
+        for g in range(n_grasp):
+            value = math.exp(log_post[o, g] - top)
+            log_post[o, g] = value
+            total += value
+    for o in range(n_obj):
+        for g in range(n_grasp):
+            log_post[o, g] /= total
+    return log_post
 
 
 def relax_belief(
@@ -169,11 +180,31 @@ def relax_belief(
         raise ValueError(f"forget_rate must be in [0, 1], got {forget_rate}")
     if not 0.0 <= floor * belief.size <= 1.0:
         raise ValueError(f"floor must be in [0, 1/(N·G)], got {floor}")
-    out = belief if forget_rate == 0.0 else (1.0 - forget_rate) * belief + forget_rate * prior
-    if floor > 0.0:
-        out = np.maximum(out, floor)
-    result: FloatArray = out / np.add.reduce(out, axis=None)
-    return result
+    if belief.shape != prior.shape:
+        raise ValueError(f"belief {belief.shape} and prior {prior.shape} differ in shape")
+    return _relax(belief, prior, float(forget_rate), float(floor))
+
+
+@kernel("f8[:, ::1](f8[:, :], f8[:, :], f8, f8)")
+def _relax(
+    belief: FloatArray, prior: FloatArray, forget_rate: float, floor: float
+) -> FloatArray:  # pragma: no cover
+    n_obj, n_grasp = belief.shape
+    out = np.empty((n_obj, n_grasp))
+    total = 0.0
+    for o in range(n_obj):
+        for g in range(n_grasp):
+            value = belief[o, g]
+            if forget_rate != 0.0:
+                value = (1.0 - forget_rate) * value + forget_rate * prior[o, g]
+            if floor > 0.0:
+                value = max(value, floor)
+            out[o, g] = value
+            total += value
+    for o in range(n_obj):
+        for g in range(n_grasp):
+            out[o, g] /= total
+    return out
 
 
 def assist_action(
@@ -211,11 +242,19 @@ def assist_unchecked(
         return best
     if mode != "mean":
         raise ValueError(f"unknown assistance mode {mode!r}")
-    # Σ_o Σ_g b·target − Σ_g (Σ_o b)·pos: two small contractions instead of an (N, G, 3) temporary.
-    # (np.dot and the ufunc's reduce: the same operations as @ and b.sum(axis=0), with less
-    # dispatch overhead.)
-    weighted: FloatArray = _einsum("og,ogk->k", b, tgt) - np.dot(np.add.reduce(b, axis=0), pos)
-    return weighted
+    return _assist_mean(b, tgt, pos)
+
+
+@kernel("f8[::1](f8[:, :], f8[:, :, :], f8[:, :])")
+def _assist_mean(b: FloatArray, tgt: FloatArray, pos: FloatArray) -> FloatArray:  # pragma: no cover
+    out = np.zeros(3)
+    n_obj, n_grasp = b.shape
+    for o in range(n_obj):
+        for g in range(n_grasp):
+            w = b[o, g]
+            for k in range(3):
+                out[k] += w * (tgt[o, g, k] - pos[g, k])
+    return out
 
 
 def blend(a_h: npt.ArrayLike, a_r: npt.ArrayLike, alpha: float) -> FloatArray:
