@@ -9,22 +9,27 @@ ARG RISO_EXTRAS=
 ENV PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    RISO_DATA_DIR=/data
+    RISO_DATA_DIR=/data \
+    NUMBA_CACHE_DIR=/var/cache/riso/numba
 
 WORKDIR /app
 COPY . /app
 # Installed in place (--editable): server/app.py and server/db/engine.py find web/ and migrations/ beside
 # the packages in this source tree, and a plain `pip install .` copies only the packages into
 # site-packages, so the server would start without its pages and fail to migrate. The bytecode is
-# compiled here because the server's user cannot write to /app.
+# compiled here because the server's user cannot write to /app; so are the numba kernels
+# (riso_control/_jit.py), into NUMBA_CACHE_DIR, so that the server does not compile them at
+# every start.
 RUN pip install --editable ".${RISO_EXTRAS:+[${RISO_EXTRAS}]}" \
-    && python -m compileall -q riso_control server studies migrations
+    && python -m compileall -q riso_control server studies migrations \
+    && python -c "import riso_control.kinematics, riso_control.intent"
 
 # The server runs unprivileged; /data is its own, and a new named volume mounted there takes the
 # owner from the image.
 RUN useradd --system --uid 10001 --user-group --create-home riso \
     && mkdir -p /data \
-    && chown riso:riso /data
+    && chown riso:riso /data \
+    && chown -R riso:riso /var/cache/riso
 USER riso
 VOLUME /data
 

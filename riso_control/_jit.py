@@ -7,8 +7,12 @@ without it.
 
 Every kernel is compiled when its module is imported (an explicit signature), never at its first
 call: a real-time loop must not stall for a compiler in its first tick. The machine code is
-cached beside the source (numba's ``cache=True``; elsewhere when that is not writable), so only
-the first import on a machine pays for the compile.
+cached (numba's ``cache=True``: in ``__pycache__`` beside the source, or in ``NUMBA_CACHE_DIR``
+when that is set, as the Docker image does), so only the first import on a machine pays for the
+compile, about 5 s on the 2-core machine; a cached import takes about 0.1 s.
+
+The kernels do the same arithmetic as the numpy expressions they replaced, in a different order
+(a loop's sum rather than BLAS's), so their results differ from those in the last bits only.
 """
 
 from __future__ import annotations

@@ -99,9 +99,6 @@ def update_belief(
         # No evidence: return the prior as it was, not a rounding-perturbed copy of it.
         prior: FloatArray = b / total
         return prior
-    if np.any(b == 0.0):
-        with np.errstate(divide="ignore"):
-            return posterior_unchecked(b, tgt, now, nxt, beta)
     return posterior_unchecked(b, tgt, now, nxt, beta)
 
 

@@ -65,6 +65,32 @@ def test_beta_zero_means_actions_carry_no_information(scene: tuple[FloatArray, .
     np.testing.assert_allclose(post, belief, rtol=1e-12, atol=1e-15)
 
 
+@FAST
+@given(scenes(), st.floats(0.0, 300.0))
+def test_posterior_is_bayes_rule_with_the_boltzmann_likelihood(
+    scene: tuple[FloatArray, ...], beta: float
+) -> None:
+    """The compiled update against Eq. 5-7 written out: b' ∝ b · exp(β (‖o−s‖² − ‖o−s'‖²))."""
+    belief, targets, now, nxt = scene
+    closer = np.sum((targets - now) ** 2, axis=-1) - np.sum((targets - nxt) ** 2, axis=-1)
+    expected = belief * np.exp(beta * closer)
+    expected /= expected.sum()
+    post = intent.update_belief(belief, targets, now, nxt, beta)
+    np.testing.assert_allclose(post, expected, rtol=1e-9, atol=1e-300)
+
+
+def test_the_hot_path_refuses_nothing_silently() -> None:
+    """A NaN belief or a step that no hypothesis survives gives NaN (which the controller
+    refuses and keeps its belief), never a made-up distribution."""
+    targets = np.zeros((2, 1, 3))
+    now = np.zeros((1, 3))
+    nxt = np.full((1, 3), 0.01)
+    nan_belief = np.array([[np.nan], [1.0]])
+    assert np.isnan(intent.posterior_unchecked(nan_belief, targets, now, nxt, 100.0)).all()
+    no_mass = np.zeros((2, 1))
+    assert np.isnan(intent.posterior_unchecked(no_mass, targets, now, nxt, 100.0)).all()
+
+
 @st.composite
 def approach_scenes(draw: st.DrawFn) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int]:
     """One grasp frame moving straight at target k; every other target lies less far along that
