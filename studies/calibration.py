@@ -437,16 +437,29 @@ def _sha256_text(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-#: The files whose code decides what a simulated Human run does (hashed into the output).
+#: The files whose code or data decides what a simulated Human run does (hashed into the
+#: output), with ``riso_control/sim/*.py`` and the object catalog. A test checks that every
+#: module a run imports is here.
 BEHAVIOUR_FILES = (
     "studies/participants.py",
     "studies/calibration.py",
+    "studies/protocol.py",
+    "studies/riso_2023/protocol.toml",
     "studies/runner.py",
-    "riso_control/controller.py",
-    "riso_control/physics.py",
+    "riso_control/_jit.py",
+    "riso_control/backends/base.py",
+    "riso_control/backends/sim.py",
     "riso_control/catalog.py",
+    "riso_control/controller.py",
     "riso_control/input_mapping.py",
+    "riso_control/intent.py",
     "riso_control/kinematics.py",
+    "riso_control/physics.py",
+    "riso_control/records.py",
+    "riso_control/safety.py",
+    "riso_control/scene.py",
+    "riso_control/station.py",
+    "riso_control/trials.py",
 )
 
 
@@ -459,9 +472,9 @@ def _provenance() -> dict[str, Any]:
         + [root / "riso_control" / "data" / "objects.toml"]
     )
     for path in files:
-        if path.exists():
-            digest.update(path.relative_to(root).as_posix().encode())
-            digest.update(path.read_bytes())
+        # A listed file that is gone fails here rather than silently leaving the hash.
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from studies import calibration
 from studies.calibration import (
     PAPER_HUMAN_SUCCESS,
     TELEOP_TARGETS,
@@ -198,3 +202,26 @@ def test_the_command_writes_the_model_and_rejects_a_zero_budget(tmp_path) -> Non
     bad = tmp_path / "bad.json"
     assert main(["calibrate-operator", "--out", str(bad), "--budget", "0"]) == 2
     assert not bad.exists()
+
+
+def test_the_fits_behaviour_hash_covers_every_module_a_run_imports() -> None:
+    """The operator model records a hash of the code that decides a simulated run; a module a
+    run imports that the hash leaves out would let that code change unnoticed."""
+    code = (
+        "import sys, studies.calibration, studies.runner, riso_control.backends.sim\n"
+        "print('\\n'.join(m.__file__ for n, m in sys.modules.items()"
+        " if n.startswith('riso_control') and getattr(m, '__file__', None)))"
+    )
+    root = Path(calibration.__file__).resolve().parent.parent
+    loaded = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root
+    ).stdout.split()
+    hashed = {root / f for f in calibration.BEHAVIOUR_FILES} | set(
+        (root / "riso_control" / "sim").glob("*.py")
+    )
+    # (Package __init__ files only re-export.)
+    missing = [
+        p for p in map(Path, loaded) if p.name != "__init__.py" and p.resolve() not in hashed
+    ]
+    assert not missing, f"modules a run imports but the fit's hash leaves out: {missing}"
+    assert all(p.exists() for p in hashed)
