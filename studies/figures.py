@@ -74,6 +74,9 @@ def _style() -> Iterator[None]:
                 # searchable and editable in the paper's figures.
                 "svg.fonttype": "none",
                 "pdf.fonttype": 42,
+                # SVG element ids are hashes salted at random unless a salt is set: with a
+                # fixed one, the same figure gives the same file.
+                "svg.hashsalt": "riso",
             }
         ),
     ):

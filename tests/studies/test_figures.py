@@ -56,6 +56,15 @@ def test_figures_are_written_in_all_three_formats(results: dict[str, Any], tmp_p
     assert (tmp_path / "figures" / "metrics.png").read_bytes().startswith(b"\x89PNG")
 
 
+def test_the_same_results_give_the_same_files(results: dict[str, Any], tmp_path: Path) -> None:
+    """Byte for byte, in every format, so that a figure's diff in the repository means a change
+    in what it shows."""
+    first = write_figures(results, tmp_path / "a")
+    second = write_figures(results, tmp_path / "b")
+    for a, b in zip(first, second, strict=True):
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
 def test_metrics_svg_carries_the_metric_labels_and_stars(results: dict[str, Any]) -> None:
     svg = figure_svg(results, "metrics")
     assert svg.lstrip().startswith("<?xml")
