@@ -55,6 +55,9 @@ __all__ = [
 DEPENDENCIES: tuple[str, ...] = (
     "numpy",
     "scipy",
+    # numba and the LLVM it compiles with build the per-tick kernels (riso_control/_jit.py).
+    "numba",
+    "llvmlite",
     "sqlalchemy",
     "alembic",
     "fastapi",
