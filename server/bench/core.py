@@ -52,7 +52,7 @@ def _loop_update_and_assist(
 ) -> tuple[list[list[float]], list[float]]:
     """The same maths as ``update_belief`` + ``assist_action``, as a plain Python loop.
 
-    This is the reference the vectorised version is measured against (and tested against).
+    This is the reference the compiled per-tick path is measured against (and tested against).
     """
     import math
 
@@ -95,13 +95,14 @@ def bench_intent() -> list[Figure]:
     for n in (15, 500):
         belief, targets, pos, nxt = _intent_case(n)
 
-        def vectorised(
+        def per_tick(
             belief: np.ndarray = belief,
             targets: np.ndarray = targets,
             pos: np.ndarray = pos,
             nxt: np.ndarray = nxt,
         ) -> object:
-            # The controller's per-tick path: the same maths as the loop, no input checks.
+            # The controller's per-tick path (compiled kernels, no input checks) against the
+            # same maths in plain Python below.
             b = intent.posterior_unchecked(belief, targets, pos, nxt, 100.0)
             return intent.assist_unchecked(b, targets, pos)
 
@@ -111,7 +112,7 @@ def bench_intent() -> list[Figure]:
             return _loop_update_and_assist(*lists, 100.0)
 
         repeats = 2000 if n == 15 else 300
-        v_us = median_us(vectorised, repeats=repeats)
+        v_us = median_us(per_tick, repeats=repeats)
         l_us = median_us(looped, repeats=max(50, repeats // 10), warmup=5)
         figures.append(Figure(f"intent_{n}x3_us", v_us, "us"))
         figures.append(Figure(f"intent_loop_ratio_{n}x3", l_us / v_us, "x"))
