@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import resource
 import secrets
 import subprocess
 import sys
@@ -29,7 +28,6 @@ from sqlalchemy.engine import make_url
 from riso_control.controller import TickRecord
 from riso_control.input_mapping import N_BUTTONS, GamepadSnapshot
 from server.db.engine import make_engine, make_session_factory, upgrade_to_head
-from server.db.export import export_csv
 from server.db.models import Participant, Run, Sample, Study
 from server.db.packing import pack_f32
 from server.db.sample_writer import SAMPLE_COLUMNS, SampleRow, SampleWriter
@@ -225,40 +223,6 @@ def _fill_samples(engine: sa.Engine, run_ids: list[int], n_rows: int) -> None:
             done += count
 
 
-def _peak_rss_kib() -> int:
-    """Peak resident set of this process since its exec, in KiB.
-
-    Linux's ``VmHWM`` rather than ``ru_maxrss``: ``ru_maxrss`` survives ``execve``, so a child
-    forked from a large parent would report the parent's size.
-    """
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/self/status").read_text(encoding="ascii").splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-
-
-def _export_child_main(url: str, schema: str, study_id: str, result_path: str) -> None:
-    """Child process entry: exports the study's samples as CSV to /dev/null.
-
-    Writes ``{"elapsed_s", "peak_kib", "n_bytes"}`` as JSON to ``result_path``.
-    """
-    engine = make_engine(url, schema=schema or None)
-    try:
-        start_s = time.perf_counter()
-        n_bytes = 0
-        with open(os.devnull, "wb") as sink:
-            for chunk in export_csv(engine, study_id=int(study_id), kind="samples"):
-                sink.write(chunk)
-                n_bytes += len(chunk)
-        elapsed_s = time.perf_counter() - start_s
-    finally:
-        engine.dispose()
-    peak_kib = _peak_rss_kib()
-    result = {"elapsed_s": elapsed_s, "peak_kib": peak_kib, "n_bytes": n_bytes}
-    Path(result_path).write_text(json.dumps(result), encoding="utf-8")
-
-
 def bench_export(url: str, n_rows: int = 1_000_000) -> tuple[float, float]:
     """CSV export of ``n_rows`` samples (10 runs of one study): wall time and peak memory.
 
@@ -266,7 +230,10 @@ def bench_export(url: str, n_rows: int = 1_000_000) -> tuple[float, float]:
     streams :func:`server.db.export.export_csv` (what the export route serves) to
     ``/dev/null``. The time is measured around the export only. The peak is the child's
     peak resident set (``VmHWM``) over its whole life, including the Python interpreter and its
-    imports (numpy, SQLAlchemy: about 70 MB), so it overstates the export's own share.
+    imports (numpy, SQLAlchemy: about 70 MB), so it overstates the export's own share. The
+    child imports only what the export runs on (``server/bench/export_child.py``), not the
+    control core, whose compiled kernels load numba's compiler (about 125 MB) into any process
+    that imports them: the server holds that once, whatever it exports.
     The database server's memory (PostgreSQL backends) is not included.
 
     Args:
@@ -305,9 +272,7 @@ def bench_export(url: str, n_rows: int = 1_000_000) -> tuple[float, float]:
             result_path = Path(directory) / "export.json"
             # A fresh interpreter (not fork, not multiprocessing's spawn, which would re-run the
             # caller's __main__) so that the peak reflects the export alone.
-            code = (
-                "import sys; from server.bench.db import _export_child_main as m; m(*sys.argv[1:])"
-            )
+            code = "import sys; from server.bench.export_child import main; main(*sys.argv[1:])"
             environment = dict(os.environ)
             environment["PYTHONPATH"] = os.pathsep.join(
                 filter(None, [str(REPO_ROOT), environment.get("PYTHONPATH")])

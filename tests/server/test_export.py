@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import subprocess
+import sys
 from datetime import UTC, datetime
 
 import pytest
@@ -245,3 +247,15 @@ def test_a_samples_label_that_is_not_plain_text_is_written_as_the_generic_writer
     assert fast == b"".join(generic)
     records = _csv_records([fast])
     assert formula_safe(code) in {r["participant"] for r in records}
+
+
+def test_the_export_and_its_benchmark_child_load_no_compiler() -> None:
+    """The export runs on the database layer alone: neither it nor the benchmark's child pulls in
+    the control core, whose numba kernels would add their compiler (about 125 MB) to
+    ``export_1m_samples_peak_mb``."""
+    code = (
+        "import sys, server.db.export, server.bench.export_child; "
+        "print(sorted(m for m in sys.modules if m.startswith(('numba', 'riso_control'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
