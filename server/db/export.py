@@ -660,7 +660,7 @@ _TEXT_COLUMNS = frozenset(
     {
         "participant", "condition", "status", "started_at", "finished_at", "created_at",
         "object", "grasp", "failure_reason", "inferred_grasp", "auto_failure_reason",
-        "coded_failure_reason", "note",
+        "coded_failure_reason", "note", "code_version", "provenance",
     }
 )  # fmt: skip
 

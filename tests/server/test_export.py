@@ -67,6 +67,10 @@ def study(session: Session) -> dict[str, int]:
     first.grasp_time_s = 21.25
     first.grasp_distance_m = 0.875
     first.input_time_s = 9.5
+    # A run started from a git checkout: its code version is a commit, its provenance JSON.
+    first.provenance = {
+        "code": {"git_commit": "0123456789" * 4, "git_dirty": False, "package_version": "0.1.0"}
+    }
     add_trial(session, first, 0, object="Egg", auto_success=True, duration_s=20.5)
     coded = add_trial(
         session, first, 1, object="Chocolate Syrup", grasp="rigid", auto_success=False,
@@ -210,6 +214,8 @@ def test_parquet_export_holds_the_same_rows_as_json(
     rows = list(export_rows(session, study_id=study["study_id"], kind=kind))  # type: ignore[arg-type]
     assert table.column_names == list(EXPORT_COLUMNS[kind])  # type: ignore[index]
     assert table.to_pylist() == rows
+    if kind == "runs":  # text columns, not a float column that refuses a commit hash
+        assert {r["code_version"] for r in rows} == {"0123456789" * 4, None}
 
 
 def test_csv_cells_that_a_spreadsheet_would_run_are_neutralised(
