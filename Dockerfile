@@ -20,9 +20,18 @@ COPY . /app
 # compiled here because the server's user cannot write to /app; so are the numba kernels
 # (riso_control/_jit.py), into NUMBA_CACHE_DIR, so that the server does not compile them at
 # every start.
+# The per-tick modules are compiled with mypyc (riso_control/_native.py): gcc and mypy are
+# needed for that step only and leave the image with it.
 RUN pip install --editable ".${RISO_EXTRAS:+[${RISO_EXTRAS}]}" \
+    && apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install "mypy>=2.0" \
+    && python scripts/build_native.py \
+    && pip uninstall -y mypy \
+    && apt-get purge -y --auto-remove gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/* build \
     && python -m compileall -q riso_control server studies migrations \
-    && python -c "import riso_control.kinematics, riso_control.intent"
+    && python -c "import riso_control.kinematics, riso_control.intent, riso_control._native as n; assert n.STATUS.compiled, n.STATUS.reason"
 
 # The server runs unprivileged; /data is its own, and a new named volume mounted there takes the
 # owner from the image.

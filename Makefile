@@ -12,7 +12,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# The per-tick modules compiled with mypyc (riso_control/_native.py); it does nothing when the
+# extensions were built from the sources on disk.
 install: $(STAMP)
+	$(BIN)/python scripts/build_native.py
 
 run: install
 	$(BIN)/riso serve
@@ -53,4 +56,5 @@ bench: install
 	$(BIN)/riso bench
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build riso_control/_native_build.json
+	find riso_control studies -name '*.so' -delete

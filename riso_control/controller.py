@@ -33,7 +33,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from riso_control import intent, kinematics
+from riso_control import _native, intent, kinematics
 from riso_control.input_mapping import OperatorCommand
 from riso_control.physics import HandParams, PadParams
 from riso_control.records import FingerAction, ObjectView, RobotCommand, RobotState
@@ -633,3 +633,7 @@ def _replace(config: ControllerConfig, **changes: object) -> ControllerConfig:
     from dataclasses import replace
 
     return replace(config, **changes)  # type: ignore[arg-type]
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(ControllerConfig, TickRecord)

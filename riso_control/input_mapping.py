@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from riso_control import _native
+
 FloatArray = npt.NDArray[np.float64]
 
 N_AXES = 4
@@ -187,3 +189,7 @@ class InputMapping:
             # Held or tapped: a Start tap shorter than the send period still stops the arm.
             estop=b[BUTTON_START] >= thr or n_start > 0,
         )
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(GamepadSnapshot, OperatorCommand, InputMapping)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from riso_control import _native
 from riso_control.catalog import ObjectSpec
 
 FloatArray = npt.NDArray[np.float64]
@@ -346,3 +347,7 @@ def pile_items_lifted(
     if per_item_capacity < spec.item_mass_kg * G_MPS2:
         return 0
     return min(remaining, n_contact)
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(PadParams, HandParams)

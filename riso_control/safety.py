@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from riso_control import _native
 from riso_control.scene import SceneGeometry
 
 FloatArray = npt.NDArray[np.float64]
@@ -138,3 +139,7 @@ class SafetyEnvelope:
         lo, hi = self.pressure_range_psi
         # A non-finite request falls back to ambient: neither gripping nor blowing off.
         return min(max(pressure_psi, lo), hi) if math.isfinite(pressure_psi) else 0.0
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(EnvelopeFlags, SafetyEnvelope)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+from riso_control import _native
 from riso_control.backends.base import Backend
 from riso_control.controller import Controller, TickRecord
 from riso_control.input_mapping import GamepadSnapshot, InputMapping, OperatorCommand
@@ -148,3 +149,7 @@ class Station:
     @property
     def remaining_objects(self) -> list[ObjectView]:
         return [o for o in self.backend.objects() if o.status == "table"]
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(StationTick)

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+from riso_control import _native
 from riso_control.controller import TickRecord
 from riso_control.records import WorldEvent
 
@@ -118,3 +119,7 @@ class TrialSegmenter:
                 cur.failure_reason = "timeout"
         self.current = None
         return cur
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(TrialChange)

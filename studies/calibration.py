@@ -11,7 +11,7 @@ Two data sets, both from pure teleoperation (α = 1):
   speed is the backward difference of the logged end-effector position between samples;
 * the paper's Table I, Human column, per-object success (``PAPER_HUMAN_SUCCESS``).
 
-The fit varies the ``Population``'s fitted parameters (``Population.FITTED``) with a seeded
+The fit varies the ``Population``'s fitted parameters (``FITTED``) with a seeded
 Nelder-Mead search in log-parameter space. Every candidate is evaluated on the same participants
 and layouts (common random numbers), so the objective is a deterministic function of the
 parameters and the search is reproducible bit for bit from its seed. The Shared condition is
@@ -38,7 +38,7 @@ import numpy.typing as npt
 
 from riso_control import input_mapping as im
 from riso_control.station import StationTick
-from studies.participants import Population, draw_skill
+from studies.participants import FITTED, Population, draw_skill
 from studies.protocol import load_protocol
 
 log = logging.getLogger(__name__)
@@ -350,14 +350,14 @@ def evaluate(
     params = population.as_dict()
     jobs = [(params, i, s, r, max_sim_time_s) for i, (s, r) in enumerate(seeds)]
     runs = list(pool.map(_job, jobs)) if pool is not None else [_job(j) for j in jobs]
-    return summarise({k: params[k] for k in Population.FITTED}, runs)
+    return summarise({k: params[k] for k in FITTED}, runs)
 
 
 # --- the search --------------------------------------------------------------------------------
 def _to_unit(params: dict[str, float]) -> FloatArray:
     """Fitted parameters → the search's coordinates: log scale, 0..1 across the bounds."""
     out = []
-    for name in Population.FITTED:
+    for name in FITTED:
         lo, hi = BOUNDS[name]
         out.append((math.log(params[name]) - math.log(lo)) / (math.log(hi) - math.log(lo)))
     return np.array(out)
@@ -365,7 +365,7 @@ def _to_unit(params: dict[str, float]) -> FloatArray:
 
 def _from_unit(u: FloatArray) -> dict[str, float]:
     out: dict[str, float] = {}
-    for name, v in zip(Population.FITTED, np.clip(u, 0.0, 1.0).tolist(), strict=True):
+    for name, v in zip(FITTED, np.clip(u, 0.0, 1.0).tolist(), strict=True):
         lo, hi = BOUNDS[name]
         # Rounded so that the frozen file and the search agree exactly on what was evaluated.
         out[name] = round(math.exp(math.log(lo) + v * (math.log(hi) - math.log(lo))), 6)
@@ -567,7 +567,7 @@ def calibrate(
 
         def loss(u: FloatArray) -> float:
             params = _from_unit(u)
-            key = tuple(params[k] for k in Population.FITTED)
+            key = tuple(params[k] for k in FITTED)
             if key not in cache:
                 ev = evaluate(
                     replace(base, **params), search_seeds, real_pool, budget.max_sim_time_s
@@ -586,7 +586,7 @@ def calibrate(
                     progress(len(cache), best[0])
             return cache[key]
 
-        start = {k: float(getattr(base, k)) for k in Population.FITTED}
+        start = {k: float(getattr(base, k)) for k in FITTED}
         u_best, _ = nelder_mead(loss, _to_unit(start), rng, max_evaluations=budget.evaluations)
         fitted = _from_unit(u_best)
         population = replace(base, **fitted)
@@ -607,7 +607,7 @@ def calibrate(
             "final_runs": budget.final_runs,
             "max_sim_time_s": budget.max_sim_time_s,
         },
-        "fitted": list(Population.FITTED),
+        "fitted": list(FITTED),
         "bounds": {k: list(v) for k, v in BOUNDS.items()},
         "start": start,
         "population": population.as_dict(),

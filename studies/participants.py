@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from riso_control import _native
 from riso_control import input_mapping as im
 from riso_control.catalog import ObjectSpec
 from riso_control.input_mapping import GamepadSnapshot
@@ -94,6 +95,18 @@ class Skill:
         return {k: float(v) for k, v in self.__dict__.items()}
 
 
+#: The :class:`Population` fields that ``riso calibrate-operator`` fits (a module constant: a
+#: compiled dataclass, riso_control/_native.py, would take a class constant for a field).
+FITTED: tuple[str, ...] = (
+    "burst_median_s",
+    "pause_median_s",
+    "gain_per_m",
+    "extra_axis_p",
+    "full_push_p",
+    "perception_scale",
+)
+
+
 @dataclass(frozen=True)
 class Population:
     """The central values of the participants' skill, and how much participants differ.
@@ -127,15 +140,6 @@ class Population:
     #: motion, 0.6 rad ≈ 35° is "heading roughly where I want".
     trust_speed_mps: float = 0.02
     trust_angle_rad: float = 0.6
-
-    FITTED = (
-        "burst_median_s",
-        "pause_median_s",
-        "gain_per_m",
-        "extra_axis_p",
-        "full_push_p",
-        "perception_scale",
-    )
 
     def as_dict(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
@@ -897,3 +901,7 @@ class SimulatedOperator:
             self.gave_up.append(obj.name)
             station.give_up("not_lifted", object_name=obj.name)
             self._enter(Phase.SETTLE, t)
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(Skill, Population)

@@ -5,7 +5,7 @@ can be traced back to the code and the files that made it. Shape::
 
     {
       "code": {"git_commit": "<40 hex>" | None, "git_dirty": bool | None,
-               "package_version": "0.1.0"},
+               "package_version": "0.1.0", "compiled": bool},
       "protocol": {"name": "riso-2023", "source": "<path or package resource>",
                    "sha256": "<64 hex>"},
       "operator_model": {"path": "<path>", "sha256": "<64 hex>"} | None,
@@ -14,8 +14,10 @@ can be traced back to the code and the files that made it. Shape::
       "recorded_at": "<ISO 8601 UTC>"
     }
 
-``git_commit``, ``git_dirty`` and ``recorded_at`` change from one checkout or moment to the next
-(:data:`VOLATILE_FIELDS`); everything else is fixed by the files and the installed packages.
+``git_commit``, ``git_dirty`` and ``recorded_at`` change from one checkout or moment to the next,
+and ``compiled`` (whether the per-tick modules ran as their mypyc build, riso_control/_native.py)
+from one build to the next without changing a result (:data:`VOLATILE_FIELDS`); everything else is
+fixed by the files and the installed packages.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from riso_control import _native
 from studies.protocol import Protocol, protocol_source
 
 log = logging.getLogger(__name__)
@@ -70,6 +73,7 @@ DEPENDENCIES: tuple[str, ...] = (
 VOLATILE_FIELDS: tuple[tuple[str, str | None], ...] = (
     ("code", "git_commit"),
     ("code", "git_dirty"),
+    ("code", "compiled"),
     ("recorded_at", None),
 )
 
@@ -107,6 +111,7 @@ def code_version() -> dict[str, Any]:
 
     ``git_dirty`` is true when tracked files differ from the commit (untracked files are
     ignored: result files and figures live in the tree). The package version is always given.
+    ``compiled`` says whether the per-tick modules ran compiled (riso_control/_native.py).
     """
     commit = _git("rev-parse", "HEAD")
     dirty: bool | None = None
@@ -121,6 +126,7 @@ def code_version() -> dict[str, Any]:
         "git_commit": commit.strip() if commit else None,
         "git_dirty": dirty,
         "package_version": version,
+        "compiled": _native.STATUS.compiled,
     }
 
 

@@ -429,6 +429,10 @@ def test_dockerignore_keeps_what_the_image_needs_and_no_secrets() -> None:
             relative = path.relative_to(REPO_ROOT).as_posix()
             if "__pycache__" in relative or relative.endswith(".pyc"):
                 continue
+            # The host's compiled modules (riso_control/_native.py): the image builds its own.
+            if relative.endswith(".so") or relative == "riso_control/_native_build.json":
+                assert _ignored(relative, patterns), f".dockerignore lets {relative} in"
+                continue
             assert not _ignored(relative, patterns), f".dockerignore drops {relative}"
     # The compose .env holds the admin token; the local venv would shadow the image's install.
     for name in (".env", ".venv", ".git"):

@@ -24,12 +24,12 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
 
-from riso_control import kinematics, physics
+from riso_control import _native, kinematics, physics
 from riso_control.catalog import ObjectSpec
 from riso_control.records import ObjectStatus, ObjectView, RobotCommand, RobotState, WorldEvent
 from riso_control.scene import Placement, SceneGeometry
@@ -130,7 +130,7 @@ def _edge_allowance_m(shape: str) -> float:
 class Simulator:
     """Kinematic Panda + RISO gripper + objects. Step it with ``apply(cmd)`` then ``step()``."""
 
-    GRASP_NAMES: tuple[str, ...] = ("rigid", "soft_1", "soft_2")
+    GRASP_NAMES: ClassVar[tuple[str, ...]] = ("rigid", "soft_1", "soft_2")
 
     def __init__(
         self,
@@ -381,7 +381,7 @@ class Simulator:
         fits = extent <= self.width_m and centred
         overlap_across = abs(across) <= 0.5 * (across_extent + hand.finger_width_m) - 0.004
         # Fingertips must be below the top and above the table (a little height to squeeze).
-        reached = o.z + 0.004 <= tcp[2] <= o.top_z - 0.005
+        reached = bool(o.z + 0.004 <= tcp[2] <= o.top_z - 0.005)
         return fits and overlap_across and reached
 
     def _step_fingers(self, cmd: RobotCommand, dt: float, events: list[WorldEvent]) -> None:
@@ -843,3 +843,7 @@ class Simulator:
                     o.held_items = 0
                     o.x, o.y = o.heap_x, o.heap_y
                 events.append(WorldEvent(self.t_s, "landed", o.spec.name, "", items, where))
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(SimConfig)

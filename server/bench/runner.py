@@ -32,6 +32,7 @@ def _sim() -> list[Figure]:
     recorded, then replayed into a fresh simulator three times; the figure is the simulated
     period over the median step time. The worst case (constant contact) follows.
     """
+    from riso_control.backends.sim import SimBackend
     from riso_control.records import RobotCommand
     from riso_control.scene import random_layout
     from riso_control.sim import world
@@ -39,19 +40,21 @@ def _sim() -> list[Figure]:
     from studies.runner import participant_skill, run_seed, simulate_run
 
     commands: list[RobotCommand] = []
-    original = world.Simulator.apply
+    # Recorded where the station hands them to the simulator: the compiled Simulator's methods
+    # (riso_control/_native.py) cannot be replaced.
+    original = SimBackend.send
 
-    def recording_apply(self: world.Simulator, cmd: RobotCommand) -> None:
-        commands.append(cmd)
-        original(self, cmd)
+    def recording_send(self: SimBackend, command: RobotCommand) -> None:
+        commands.append(command)
+        original(self, command)
 
     protocol = load_protocol()
     seed = run_seed(1, 0, "shared")
-    world.Simulator.apply = recording_apply  # type: ignore[method-assign]
+    SimBackend.send = recording_send  # type: ignore[method-assign]
     try:
         simulate_run(protocol, "shared", participant_skill(1, 0), seed)
     finally:
-        world.Simulator.apply = original  # type: ignore[method-assign]
+        SimBackend.send = original  # type: ignore[method-assign]
     specs = protocol.catalog()
     layout = random_layout(specs, seed)
     steps: list[float] = []
@@ -205,6 +208,11 @@ def run_benchmarks(only: str | None = None) -> int:
     if only is not None and only not in names and only not in {g for g, _, _ in GROUPS}:
         print(f"riso bench: unknown benchmark {only!r}; known: {sorted(names)}", file=sys.stderr)
         return 2
+    from riso_control import _native
+
+    # Every figure below depends on it, so it heads the output.
+    build = "compiled" if _native.STATUS.compiled else "interpreted"
+    print(f"# per-tick modules: {build} ({_native.STATUS.reason})", flush=True)
     failed = False
     for group, group_names, fn in GROUPS:
         if only is not None and only != group and only not in group_names:

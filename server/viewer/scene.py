@@ -216,6 +216,11 @@ class Scene:
     tcp_m: FloatArray
 
 
+# Read from an instance: the compiled ControllerConfig (riso_control/_native.py) has no class-level
+# field defaults.
+_DEFAULT_PAD_HOVER_M: float = ControllerConfig().pad_hover_m
+
+
 @dataclass(frozen=True)
 class SceneConfig:
     """Display settings and the geometry the drawing follows (the simulator's defaults)."""
@@ -227,7 +232,7 @@ class SceneConfig:
     #: Where a pad's target is drawn above the object's top face [m] when the frame does not
     #: say (:func:`build_scene`'s ``pad_hover_m``): the controller's own default (0, contact:
     #: the paper variant the shipped protocol's Shared condition runs).
-    pad_hover_m: float = ControllerConfig.pad_hover_m
+    pad_hover_m: float = _DEFAULT_PAD_HOVER_M
     #: Arrows show the action's velocity [m/s] as the distance covered in this time [s].
     arrow_scale_s: float = 1.0
     #: Labels drawn at most (ours: three names are what an operator reads at a glance).
@@ -545,7 +550,7 @@ def alignment_line(
     grasps: Sequence[str],
     grasp_pos_m: FloatArray,
     views: Sequence[ObjectView],
-    pad_hover_m: float = ControllerConfig.pad_hover_m,
+    pad_hover_m: float = _DEFAULT_PAD_HOVER_M,
 ) -> AlignmentLine | None:
     """The line from the most likely grasp frame to its target on the most likely object.
 

@@ -187,16 +187,19 @@ def test_overruns_are_counted_and_missed_slots_skipped(rig: LoopRig) -> None:
 
 
 def test_a_tick_that_raises_does_not_stop_the_loop(rig: LoopRig) -> None:
-    station_tick = rig.loop.station.tick
+    # The fault comes from the backend, as a driver's would (the compiled Station's methods
+    # cannot be replaced on an instance).
+    backend = rig.loop.station.backend
+    read_state = backend.read_state
     calls = {"n": 0}
 
-    def flaky_tick(snapshot: Any, *args: Any) -> Any:
+    def flaky_read_state() -> Any:
         calls["n"] += 1
         if calls["n"] == 5:
             raise RuntimeError("simulated driver fault")
-        return station_tick(snapshot, *args)
+        return read_state()
 
-    rig.loop.station.tick = flaky_tick  # type: ignore[method-assign]
+    backend.read_state = flaky_read_state  # type: ignore[method-assign]
     _run_until(rig, 30)
     assert calls["n"] >= 31  # it kept ticking after the fault
     # A failed tick holds the arm: the e-stop latches until someone resets it.

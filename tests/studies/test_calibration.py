@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from riso_control import _native
 from studies import calibration
 from studies.calibration import (
     PAPER_HUMAN_SUCCESS,
@@ -209,19 +210,27 @@ def test_the_fits_behaviour_hash_covers_every_module_a_run_imports() -> None:
     run imports that the hash leaves out would let that code change unnoticed."""
     code = (
         "import sys, studies.calibration, studies.runner, riso_control.backends.sim\n"
-        "print('\\n'.join(m.__file__ for n, m in sys.modules.items()"
+        "print('\\n'.join(n + ' ' + m.__file__ for n, m in sys.modules.items()"
         " if n.startswith('riso_control') and getattr(m, '__file__', None)))"
     )
     root = Path(calibration.__file__).resolve().parent.parent
     loaded = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root
-    ).stdout.split()
+    ).stdout.splitlines()
     hashed = {root / f for f in calibration.BEHAVIOUR_FILES} | set(
         (root / "riso_control" / "sim").glob("*.py")
     )
-    # (Package __init__ files only re-export.)
-    missing = [
-        p for p in map(Path, loaded) if p.name != "__init__.py" and p.resolve() not in hashed
+    # By module name, so that a compiled module counts as its source. Left out on purpose:
+    # package __init__ files (they only re-export), the compiled modules' shared library (built
+    # from the hashed sources) and the guard that picks the build (tests/test_native.py shows
+    # both builds run alike).
+    exempt = {_native.GROUP_NAME + "__mypyc", "riso_control._native"}
+    modules = dict(line.split(" ", 1) for line in loaded)
+    sources = [
+        _native.source_path(name) if name in _native.NATIVE_MODULES else Path(file)
+        for name, file in modules.items()
+        if name not in exempt
     ]
+    missing = [p for p in sources if p.name != "__init__.py" and p.resolve() not in hashed]
     assert not missing, f"modules a run imports but the fit's hash leaves out: {missing}"
     assert all(p.exists() for p in hashed)
