@@ -49,6 +49,7 @@ NATIVE_MODULES: tuple[str, ...] = (
 # mypyc's name for the shared library of one compilation group: riso_control/_native_lib__mypyc.
 GROUP_NAME = "riso_control._native_lib"
 MANIFEST = ROOT / "riso_control" / "_native_build.json"
+PACKAGES = ("riso_control", "studies")
 PURE_ENV = "RISO_PURE_PYTHON"
 
 
@@ -64,6 +65,23 @@ def extension_path(module: str) -> Path | None:
         if candidate.exists():
             return candidate
     return None
+
+
+def extension_files() -> list[Path]:
+    """Every extension module in the packages mypyc builds into, but the group's shared library."""
+    suffixes = tuple(importlib.machinery.EXTENSION_SUFFIXES)
+    found = {
+        path
+        for package in PACKAGES
+        for path in (ROOT / package).rglob("*.so")
+        if path.name.endswith(suffixes) and module_name(path) != GROUP_NAME + "__mypyc"
+    }
+    return sorted(found)
+
+
+def module_name(extension: Path) -> str:
+    relative = extension.relative_to(ROOT)
+    return ".".join((*relative.parent.parts, relative.name.split(".", 1)[0]))
 
 
 def source_digests(modules: Sequence[str] = NATIVE_MODULES) -> dict[str, str]:
@@ -85,12 +103,19 @@ def decide(
     extensions_present: Mapping[str, bool],
     recorded: Mapping[str, str] | None,
     current: Mapping[str, str],
+    orphans: Sequence[str] = (),
 ) -> NativeStatus:
-    """Whether the compiled modules may run: pure, so that each case can be tested on its own."""
-    if not any(extensions_present.values()):
+    """Whether the compiled modules may run: pure, so that each case can be tested on its own.
+
+    ``orphans`` are extensions of modules no longer in :data:`NATIVE_MODULES`, left by an older
+    build: Python would import them before their sources.
+    """
+    if not any(extensions_present.values()) and not orphans:
         return NativeStatus(False, "not built (make install builds it)")
     if pure_requested:
         return NativeStatus(False, f"{PURE_ENV}=1")
+    if orphans:
+        return NativeStatus(False, f"extensions from an older build: {', '.join(orphans)}")
     missing = sorted(m for m, present in extensions_present.items() if not present)
     if missing:
         return NativeStatus(False, f"incomplete build: no extension for {', '.join(missing)}")
@@ -149,17 +174,21 @@ class _SourceFirst:
 
 def _activate() -> NativeStatus:
     present = {m: extension_path(m) is not None for m in NATIVE_MODULES}
+    built = any(present.values())
+    orphans = sorted({module_name(p) for p in extension_files()} - set(NATIVE_MODULES))
     status = decide(
         pure_requested=os.environ.get(PURE_ENV, "") not in ("", "0"),
         extensions_present=present,
-        recorded=_recorded_digests() if any(present.values()) else None,
-        current=source_digests() if any(present.values()) else {},
+        recorded=_recorded_digests() if built else None,
+        current=source_digests() if built else {},
+        orphans=orphans,
     )
-    if not status.compiled and any(present.values()):
-        already = [m for m in NATIVE_MODULES if m in sys.modules]
+    if not status.compiled and (built or orphans):
+        routed = (*NATIVE_MODULES, *orphans)
+        already = [m for m in routed if m in sys.modules]
         if already:  # imported before this guard ran: cannot be undone, so say so loudly
             raise ImportError(f"compiled modules imported before riso_control: {already}")
-        sys.meta_path.insert(0, _SourceFirst(NATIVE_MODULES))
+        sys.meta_path.insert(0, _SourceFirst(routed))
         if not status.reason.startswith(PURE_ENV):
             warnings.warn(
                 f"riso_control runs its interpreted sources ({status.reason}); "

@@ -26,6 +26,9 @@ from riso_control import _native  # noqa: E402
 def up_to_date() -> bool:
     if any(_native.extension_path(m) is None for m in _native.NATIVE_MODULES):
         return False
+    built = {_native.module_name(p) for p in _native.extension_files()}
+    if built != set(_native.NATIVE_MODULES):
+        return False
     try:
         recorded = json.loads(_native.MANIFEST.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -51,6 +54,10 @@ def build() -> None:
 
     os.chdir(ROOT)
     _native.MANIFEST.unlink(missing_ok=True)  # a half-finished build must read as stale
+    # Every extension of an older build goes, also of a module no longer compiled: Python would
+    # import it before its source.
+    for old in _native.extension_files():
+        old.unlink()
     paths = [str(_native.source_path(m).relative_to(ROOT)) for m in _native.NATIVE_MODULES]
     extensions = mypycify(
         paths,

@@ -53,6 +53,11 @@ def test_a_fresh_complete_build_runs() -> None:
         ({"recorded": None}, "recorded no source digests"),
         ({"current": {"a.x": "1" * 64, "a.y": "3" * 64}}, "stale build: a.y changed"),
         ({"recorded": {"a.x": "1" * 64}}, "stale build: a.y changed"),
+        ({"orphans": ["a.z"]}, "extensions from an older build: a.z"),
+        (
+            {"extensions_present": {"a.x": False, "a.y": False}, "orphans": ["a.z"]},
+            "extensions from an older build: a.z",
+        ),
     ],
 )
 def test_anything_but_a_fresh_complete_build_runs_the_sources(
@@ -115,34 +120,62 @@ def test_compiled_and_interpreted_runs_agree_to_the_last_bit() -> None:
         assert json.loads(json.dumps(dataclasses.asdict(compiled))) == interpreted[condition]
 
 
-def test_a_stale_build_runs_the_sources_and_says_so(tmp_path: Path) -> None:
-    assert _native.STATUS.compiled, _native.STATUS.reason
+def _copy_of_the_build(tmp_path: Path) -> Path:
     ignore = shutil.ignore_patterns("__pycache__")
-    for package in ("riso_control", "studies"):
+    for package in _native.PACKAGES:
         shutil.copytree(ROOT / package, tmp_path / package, ignore=ignore)
-    edited = tmp_path / "riso_control" / "trials.py"
-    edited.write_text(edited.read_text(encoding="utf-8") + "\n# edited after the build\n")
-    probe = (
-        "import riso_control.controller as c, studies.participants as p\n"
-        "from riso_control import _native as n\n"
-        "print(c.__file__); print(p.__file__); print(n.STATUS.reason)\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-W", "always", "-c", probe],
+    return tmp_path
+
+
+def _probe(tree: Path, code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-W", "always", "-c", code],
         env={k: v for k, v in os.environ.items() if k != "RISO_PURE_PYTHON"}
-        | {"PYTHONPATH": str(tmp_path)},
-        cwd=tmp_path,
+        | {"PYTHONPATH": str(tree)},
+        cwd=tree,
         capture_output=True,
         text=True,
         timeout=120,
         check=True,
     )
+
+
+def test_a_stale_build_runs_the_sources_and_says_so(tmp_path: Path) -> None:
+    assert _native.STATUS.compiled, _native.STATUS.reason
+    tree = _copy_of_the_build(tmp_path)
+    edited = tree / "riso_control" / "trials.py"
+    edited.write_text(edited.read_text(encoding="utf-8") + "\n# edited after the build\n")
+    proc = _probe(
+        tree,
+        "import riso_control.controller as c, studies.participants as p\n"
+        "from riso_control import _native as n\n"
+        "print(c.__file__); print(p.__file__); print(n.STATUS.reason)\n",
+    )
     controller_file, participants_file, reason = proc.stdout.strip().splitlines()
     # Every compiled module falls back, not only the edited one: they call one another in C.
-    assert controller_file == str(tmp_path / "riso_control" / "controller.py")
-    assert participants_file == str(tmp_path / "studies" / "participants.py")
+    assert controller_file == str(tree / "riso_control" / "controller.py")
+    assert participants_file == str(tree / "studies" / "participants.py")
     assert reason == "stale build: riso_control.trials changed since it was compiled"
     assert "RuntimeWarning" in proc.stderr and "make install" in proc.stderr
+
+
+def test_an_extension_left_by_an_older_build_is_not_imported(tmp_path: Path) -> None:
+    """A module dropped from NATIVE_MODULES keeps its extension until the next build."""
+    assert _native.STATUS.compiled, _native.STATUS.reason
+    tree = _copy_of_the_build(tmp_path)
+    built = _native.extension_path("riso_control.trials")
+    assert built is not None
+    suffix = built.name.removeprefix("trials")
+    shutil.copy(built, tree / "riso_control" / ("catalog" + suffix))
+    proc = _probe(
+        tree,
+        "import riso_control.catalog as c\n"
+        "from riso_control import _native as n\n"
+        "print(c.__file__); print(n.STATUS.reason)\n",
+    )
+    catalog_file, reason = proc.stdout.strip().splitlines()
+    assert catalog_file == str(tree / "riso_control" / "catalog.py")
+    assert reason == "extensions from an older build: riso_control.catalog"
 
 
 def _frozen_dataclasses(module_name: str) -> list[type]:
