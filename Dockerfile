@@ -26,7 +26,7 @@ RUN pip install --editable ".${RISO_EXTRAS:+[${RISO_EXTRAS}]}" \
     && apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
     && pip install "mypy>=2.0" \
-    && python scripts/build_native.py \
+    && python scripts/build_native.py --strict \
     && pip uninstall -y mypy \
     && apt-get purge -y --auto-remove gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/* build \

@@ -81,11 +81,25 @@ def build() -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--force", action="store_true", help="rebuild even when up to date")
+    parser.add_argument(
+        "--strict", action="store_true", help="fail when the build fails (default: warn)"
+    )
     args = parser.parse_args()
     if not args.force and up_to_date():
         print("compiled modules are up to date")
         return 0
-    build()
+    try:
+        build()
+    except Exception as exc:  # no C compiler, a source mypyc refuses, ...
+        # A machine that cannot compile still runs everything, only slower: the import guard
+        # finds no complete, current build and loads the sources (and tests/test_native.py
+        # fails, so that CI does not measure the slow build unawares).
+        print(
+            f"build_native: the compiled modules could not be built ({type(exc).__name__}: "
+            f"{exc}); the interpreted sources will run, slower",
+            file=sys.stderr,
+        )
+        return 1 if args.strict else 0
     print(f"compiled {len(_native.NATIVE_MODULES)} modules with mypyc")
     return 0
 
