@@ -57,16 +57,6 @@ def source_path(module: str) -> Path:
     return ROOT.joinpath(*module.split(".")).with_suffix(".py")
 
 
-def extension_path(module: str) -> Path | None:
-    """The built extension of ``module`` beside its source, or None."""
-    src = source_path(module)
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        candidate = src.with_suffix(suffix)
-        if candidate.exists():
-            return candidate
-    return None
-
-
 def extension_files() -> list[Path]:
     """Every extension module in the packages mypyc builds into, but the group's shared library."""
     suffixes = tuple(importlib.machinery.EXTENSION_SUFFIXES)
@@ -92,9 +82,6 @@ def source_digests(modules: Sequence[str] = NATIVE_MODULES) -> dict[str, str]:
 class NativeStatus:
     compiled: bool
     reason: str
-
-    def as_dict(self) -> dict[str, object]:
-        return {"compiled": self.compiled, "reason": self.reason}
 
 
 def decide(
@@ -173,9 +160,10 @@ class _SourceFirst:
 
 
 def _activate() -> NativeStatus:
-    present = {m: extension_path(m) is not None for m in NATIVE_MODULES}
+    extensions = {module_name(p) for p in extension_files()}
+    present = {m: m in extensions for m in NATIVE_MODULES}
     built = any(present.values())
-    orphans = sorted({module_name(p) for p in extension_files()} - set(NATIVE_MODULES))
+    orphans = sorted(extensions - set(NATIVE_MODULES))
     status = decide(
         pure_requested=os.environ.get(PURE_ENV, "") not in ("", "0"),
         extensions_present=present,

@@ -1,10 +1,10 @@
 """Compile the per-tick modules (riso_control._native.NATIVE_MODULES) with mypyc, in place.
 
 Run by `make install` (and the Docker build). It does nothing when the extensions were built from
-the sources on disk; otherwise it compiles them (about a minute on 2 cores) and records each
+the sources on disk; otherwise it compiles them (about 35 s on 2 cores) and records each
 source's SHA-256 in riso_control/_native_build.json, which the import guard checks.
 
-Usage: python scripts/build_native.py [--force]
+Usage: python scripts/build_native.py [--force] [--strict]
 """
 
 from __future__ import annotations
@@ -24,8 +24,6 @@ from riso_control import _native  # noqa: E402
 
 
 def up_to_date() -> bool:
-    if any(_native.extension_path(m) is None for m in _native.NATIVE_MODULES):
-        return False
     built = {_native.module_name(p) for p in _native.extension_files()}
     if built != set(_native.NATIVE_MODULES):
         return False

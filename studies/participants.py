@@ -91,9 +91,6 @@ class Skill:
     trust_speed_mps: float = 0.02
     trust_angle_rad: float = 0.6
 
-    def as_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in self.__dict__.items()}
-
 
 #: The :class:`Population` fields that ``riso calibrate-operator`` fits (a module constant: a
 #: compiled dataclass, riso_control/_native.py, would take a class constant for a field).

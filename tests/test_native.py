@@ -163,8 +163,7 @@ def test_an_extension_left_by_an_older_build_is_not_imported(tmp_path: Path) -> 
     """A module dropped from NATIVE_MODULES keeps its extension until the next build."""
     assert _native.STATUS.compiled, _native.STATUS.reason
     tree = _copy_of_the_build(tmp_path)
-    built = _native.extension_path("riso_control.trials")
-    assert built is not None
+    (built,) = [p for p in _native.extension_files() if p.name.startswith("trials.")]
     suffix = built.name.removeprefix("trials")
     shutil.copy(built, tree / "riso_control" / ("catalog" + suffix))
     proc = _probe(
