@@ -40,6 +40,7 @@ NATIVE_MODULES: tuple[str, ...] = (
     "riso_control.controller",
     "riso_control.input_mapping",
     "riso_control.physics",
+    "riso_control.records",
     "riso_control.safety",
     "riso_control.sim.world",
     "riso_control.station",

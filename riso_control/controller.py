@@ -243,7 +243,7 @@ class ControllerConfig:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class TickRecord:
     """Everything one tick used and decided. Base frame, SI units, psi.
 
@@ -282,6 +282,58 @@ class TickRecord:
     assist_phase: AssistPhase = "off"
     #: The upward contact force [N] the tick read from the external wrench.
     contact_force_n: float = 0.0
+
+    # An explicit __init__ (the dataclass's own is not generated): compiled, it sets the fields
+    # directly, where the generated one stays interpreted (riso_control/_native.py).
+    def __init__(
+        self,
+        t_s: float,
+        q_rad: FloatArray,
+        ee_m: FloatArray,
+        grasp_pos_m: FloatArray,
+        a_h: FloatArray,
+        a_r: FloatArray,
+        a: FloatArray,
+        alpha: float,
+        belief: FloatArray,
+        objects: tuple[str, ...],
+        grasps: tuple[str, ...],
+        force_n: float,
+        pressure_psi: float,
+        pressure_setpoint_psi: float,
+        gripper_width_m: float,
+        input_active: bool,
+        over_table: bool,
+        estop: bool,
+        mode: Mode,
+        dq_radps: FloatArray,
+        flags: EnvelopeFlags | None = None,
+        assist_phase: AssistPhase = "off",
+        contact_force_n: float = 0.0,
+    ) -> None:
+        object.__setattr__(self, "t_s", t_s)
+        object.__setattr__(self, "q_rad", q_rad)
+        object.__setattr__(self, "ee_m", ee_m)
+        object.__setattr__(self, "grasp_pos_m", grasp_pos_m)
+        object.__setattr__(self, "a_h", a_h)
+        object.__setattr__(self, "a_r", a_r)
+        object.__setattr__(self, "a", a)
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "belief", belief)
+        object.__setattr__(self, "objects", objects)
+        object.__setattr__(self, "grasps", grasps)
+        object.__setattr__(self, "force_n", force_n)
+        object.__setattr__(self, "pressure_psi", pressure_psi)
+        object.__setattr__(self, "pressure_setpoint_psi", pressure_setpoint_psi)
+        object.__setattr__(self, "gripper_width_m", gripper_width_m)
+        object.__setattr__(self, "input_active", input_active)
+        object.__setattr__(self, "over_table", over_table)
+        object.__setattr__(self, "estop", estop)
+        object.__setattr__(self, "mode", mode)
+        object.__setattr__(self, "dq_radps", dq_radps)
+        object.__setattr__(self, "flags", EnvelopeFlags() if flags is None else flags)
+        object.__setattr__(self, "assist_phase", assist_phase)
+        object.__setattr__(self, "contact_force_n", contact_force_n)
 
     def top_hypotheses(self, k: int = 3) -> list[tuple[str, str, float]]:
         """The k most likely (object, grasp, probability)."""

@@ -36,7 +36,7 @@ class SnapshotError(ValueError):
     """A gamepad snapshot is malformed: wrong counts, non-numbers, or values out of range."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class GamepadSnapshot:
     """One W3C standard-layout gamepad reading."""
 
@@ -47,6 +47,18 @@ class GamepadSnapshot:
     #: that both fall between two snapshots leave ``buttons`` unchanged; the count keeps them,
     #: so a tap is one step however late or sparse the snapshots arrive.
     presses: tuple[int, ...] | None = None
+
+    # An explicit __init__ (the dataclass's own is not generated): compiled, it sets the fields
+    # directly, where the generated one stays interpreted (riso_control/_native.py).
+    def __init__(
+        self,
+        axes: tuple[float, ...],
+        buttons: tuple[float, ...],
+        presses: tuple[int, ...] | None = None,
+    ) -> None:
+        object.__setattr__(self, "axes", axes)
+        object.__setattr__(self, "buttons", buttons)
+        object.__setattr__(self, "presses", presses)
 
     @staticmethod
     def neutral() -> GamepadSnapshot:
@@ -94,7 +106,7 @@ class GamepadSnapshot:
         return GamepadSnapshot(tuple(out_axes), tuple(out_buttons), out_presses)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class OperatorCommand:
     """What the operator asks for in one tick, in SI units (psi for pressure)."""
 
@@ -110,6 +122,28 @@ class OperatorCommand:
     #: The operator's console is connected and this input is fresh. A released stick is fresh
     #: input of zero (the robot may keep assisting); stale or missing input is not (``idle``).
     fresh: bool = True
+
+    # An explicit __init__ (the dataclass's own is not generated): compiled, it sets the fields
+    # directly, where the generated one stays interpreted (riso_control/_native.py).
+    def __init__(
+        self,
+        velocity_mps: FloatArray,
+        active: bool,
+        d_force_n: float = 0.0,
+        d_pressure_psi: float = 0.0,
+        close: bool = False,
+        open: bool = False,
+        estop: bool = False,
+        fresh: bool = True,
+    ) -> None:
+        object.__setattr__(self, "velocity_mps", velocity_mps)
+        object.__setattr__(self, "active", active)
+        object.__setattr__(self, "d_force_n", d_force_n)
+        object.__setattr__(self, "d_pressure_psi", d_pressure_psi)
+        object.__setattr__(self, "close", close)
+        object.__setattr__(self, "open", open)
+        object.__setattr__(self, "estop", estop)
+        object.__setattr__(self, "fresh", fresh)
 
     @staticmethod
     def idle() -> OperatorCommand:

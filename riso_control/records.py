@@ -12,6 +12,8 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from riso_control import _native
+
 FloatArray = npt.NDArray[np.float64]
 FingerAction = Literal["close", "open", "hold"]
 #: Where an object is: on the table, held, delivered to the bin, dropped, or cleared away by the
@@ -19,7 +21,7 @@ FingerAction = Literal["close", "open", "hold"]
 ObjectStatus = Literal["table", "held", "in_bin", "dropped", "cleared"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class RobotState:
     """What the hardware (or the simulator) reports each tick. Base frame, SI units, psi."""
 
@@ -39,8 +41,34 @@ class RobotState:
     tcp_pose: FloatArray | None = None
     tcp_jacobian: FloatArray | None = None
 
+    # An explicit __init__ (the dataclass's own is not generated): compiled, it sets the fields
+    # directly, where the generated one stays interpreted (riso_control/_native.py).
+    def __init__(
+        self,
+        t_s: float,
+        q_rad: FloatArray,
+        dq_radps: FloatArray,
+        gripper_width_m: float,
+        grip_force_n: float,
+        pressure_psi: float,
+        wrench_ext: FloatArray | None = None,
+        grasped: bool = False,
+        tcp_pose: FloatArray | None = None,
+        tcp_jacobian: FloatArray | None = None,
+    ) -> None:
+        object.__setattr__(self, "t_s", t_s)
+        object.__setattr__(self, "q_rad", q_rad)
+        object.__setattr__(self, "dq_radps", dq_radps)
+        object.__setattr__(self, "gripper_width_m", gripper_width_m)
+        object.__setattr__(self, "grip_force_n", grip_force_n)
+        object.__setattr__(self, "pressure_psi", pressure_psi)
+        object.__setattr__(self, "wrench_ext", np.zeros(6) if wrench_ext is None else wrench_ext)
+        object.__setattr__(self, "grasped", grasped)
+        object.__setattr__(self, "tcp_pose", tcp_pose)
+        object.__setattr__(self, "tcp_jacobian", tcp_jacobian)
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, init=False)
 class RobotCommand:
     """What the controller asks of the hardware for one tick."""
 
@@ -48,6 +76,20 @@ class RobotCommand:
     grip_force_n: float
     pressure_setpoint_psi: float
     finger: FingerAction = "hold"
+
+    # An explicit __init__ (the dataclass's own is not generated): compiled, it sets the fields
+    # directly, where the generated one stays interpreted (riso_control/_native.py).
+    def __init__(
+        self,
+        dq_radps: FloatArray,
+        grip_force_n: float,
+        pressure_setpoint_psi: float,
+        finger: FingerAction = "hold",
+    ) -> None:
+        object.__setattr__(self, "dq_radps", dq_radps)
+        object.__setattr__(self, "grip_force_n", grip_force_n)
+        object.__setattr__(self, "pressure_setpoint_psi", pressure_setpoint_psi)
+        object.__setattr__(self, "finger", finger)
 
 
 @dataclass(frozen=True)
@@ -73,3 +115,7 @@ class WorldEvent:
     grasp: str
     items: int = 1
     where: Literal["bin", "table", ""] = ""
+
+
+# Compiled (riso_control/_native.py), these need their own pickling.
+_native.pickle_by_fields(RobotState, RobotCommand, ObjectView, WorldEvent)

@@ -18,9 +18,10 @@ from riso_control.records import ObjectView, RobotCommand, RobotState, WorldEven
 from riso_control.trials import TrialChange, TrialSegmenter, TrialState
 
 log = logging.getLogger(__name__)
+_NO_TRIAL_CHANGE = TrialChange()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class StationTick:
     """One tick's outcome, for logging and streaming: the controller's ``TickRecord`` (the
     tick's state, the one schema every layer reads) and what the station did around it (the
@@ -35,7 +36,25 @@ class StationTick:
     operator: OperatorCommand
     snapshot: GamepadSnapshot
     events: list[WorldEvent] = field(default_factory=list)
-    trials: TrialChange = TrialChange()
+    trials: TrialChange = _NO_TRIAL_CHANGE
+
+    # An explicit __init__ (the dataclass's own is not generated): compiled, it sets the fields
+    # directly, where the generated one stays interpreted (riso_control/_native.py).
+    def __init__(
+        self,
+        record: TickRecord,
+        command: RobotCommand,
+        operator: OperatorCommand,
+        snapshot: GamepadSnapshot,
+        events: list[WorldEvent] | None = None,
+        trials: TrialChange = _NO_TRIAL_CHANGE,
+    ) -> None:
+        object.__setattr__(self, "record", record)
+        object.__setattr__(self, "command", command)
+        object.__setattr__(self, "operator", operator)
+        object.__setattr__(self, "snapshot", snapshot)
+        object.__setattr__(self, "events", [] if events is None else events)
+        object.__setattr__(self, "trials", trials)
 
 
 class Station:

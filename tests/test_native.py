@@ -6,10 +6,12 @@ and a build older than its sources never runs.
 
 from __future__ import annotations
 
+import ast
 import copy
 import copyreg
 import dataclasses
 import importlib
+import inspect
 import json
 import os
 import pickle
@@ -17,11 +19,15 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 import riso_control.controller
 from riso_control import _native
+from riso_control.records import RobotState
+from riso_control.station import StationTick
 from studies.protocol import load_protocol
 from studies.runner import participant_skill, simulate_run
 
@@ -218,3 +224,87 @@ def test_a_tick_record_crosses_a_process_boundary_whole() -> None:
 def test_only_frozen_dataclasses_can_be_registered() -> None:
     with pytest.raises(TypeError, match="not a frozen dataclass"):
         _native.pickle_by_fields(dict)
+
+
+#: The records made once or more per tick: each has a hand-written ``__init__`` (mypyc leaves the
+#: one dataclasses generates interpreted, at about 25x the cost).
+_PER_TICK = {
+    "RobotState",
+    "RobotCommand",
+    "GamepadSnapshot",
+    "OperatorCommand",
+    "TickRecord",
+    "StationTick",
+}
+
+
+def _explicit_init_dataclasses() -> list[type]:
+    return [
+        cls
+        for module_name in _native.NATIVE_MODULES
+        for cls in _frozen_dataclasses(module_name)
+        if not cls.__dataclass_params__.init  # type: ignore[attr-defined]
+    ]
+
+
+def test_the_per_tick_records_have_their_own_init() -> None:
+    assert {cls.__name__ for cls in _explicit_init_dataclasses()} == _PER_TICK
+
+
+def _init_parameters(cls: type) -> list[tuple[str, object]]:
+    """The names and default values of ``cls.__init__``'s parameters after ``self``, read from
+    the source (a compiled class reports no signature); no default is ``inspect.Parameter.empty``.
+    """
+    module = sys.modules[cls.__module__]
+    tree = ast.parse(_native.source_path(cls.__module__).read_text(encoding="utf-8"))
+    (node,) = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls.__name__]
+    (init,) = [n for n in node.body if isinstance(n, ast.FunctionDef) and n.name == "__init__"]
+    args = init.args.args[1:]
+    defaults: list[object] = [inspect.Parameter.empty] * (len(args) - len(init.args.defaults))
+    defaults += [eval(ast.unparse(d), vars(module)) for d in init.args.defaults]
+    return [(a.arg, d) for a, d in zip(args, defaults, strict=True)]
+
+
+@pytest.mark.parametrize("cls", _explicit_init_dataclasses(), ids=lambda c: c.__name__)
+def test_an_explicit_init_takes_exactly_the_fields_with_their_defaults(cls: type) -> None:
+    params = _init_parameters(cls)
+    declared = dataclasses.fields(cls)
+    assert [name for name, _ in params] == [f.name for f in declared]
+    for (_, default), f in zip(params, declared, strict=True):
+        if f.default is not dataclasses.MISSING:
+            assert default == f.default, f.name
+        elif f.default_factory is not dataclasses.MISSING:
+            # None stands for "make a fresh default" (a list, an array) in the signature.
+            assert default is None, f.name
+        else:
+            assert default is inspect.Parameter.empty, f.name
+
+
+def test_an_explicit_init_stores_each_argument_in_its_own_field() -> None:
+    """Rebuilt from its own fields, every per-tick record holds the very same objects."""
+    protocol = load_protocol("riso-2023")
+    skill = participant_skill(1, 0, protocol.population())
+    ticks: list[StationTick] = []
+    simulate_run(protocol, "shared", skill, 7, max_sim_time_s=1.0, on_tick=ticks.append)
+    tick = ticks[-1]
+    state = RobotState(
+        0.5, np.zeros(7), np.ones(7), 0.04, 20.0, -3.0, np.arange(6.0), True, np.eye(4), None
+    )
+    records: list[Any] = [tick, tick.record, tick.command, tick.operator, tick.snapshot, state]
+    assert {type(r).__name__ for r in records} == _PER_TICK
+    for record in records:
+        again = dataclasses.replace(record)
+        for f in dataclasses.fields(record):
+            before, after = getattr(record, f.name), getattr(again, f.name)
+            # Compiled, a float or bool field is stored unboxed: equal, not the same object.
+            scalar = isinstance(before, float | int | str)
+            same = after == before and type(after) is type(before) if scalar else after is before
+            assert same, (type(record), f.name)
+    # A default made per instance is fresh, never shared between instances.
+    a = RobotState(0.0, np.zeros(7), np.zeros(7), 0.0, 0.0, 0.0)
+    b = RobotState(0.0, np.zeros(7), np.zeros(7), 0.0, 0.0, 0.0)
+    assert a.wrench_ext is not b.wrench_ext and not a.wrench_ext.any()
+    assert (
+        tick.events
+        is not StationTick(tick.record, tick.command, tick.operator, tick.snapshot).events
+    )
