@@ -666,7 +666,8 @@ class Controller:
         )
         cap = cfg.assist_max_speed_mps
         if cfg.assist_speed_match is not None:
-            cap = min(cap, cfg.assist_speed_match * math.sqrt(float(a_h @ a_h)))
+            hx, hy, hz = a_h.tolist()
+            cap = min(cap, cfg.assist_speed_match * math.sqrt(hx * hx + hy * hy + hz * hz))
         return _cap(cfg.assist_gain_per_s * displacement, cap)
 
 
@@ -675,7 +676,10 @@ _ZERO3.flags.writeable = False
 
 
 def _cap(v: FloatArray, cap_mps: float) -> FloatArray:
-    speed = math.sqrt(float(np.dot(v, v)))
+    # In plain floats, not np.dot: BLAS picks its kernel by CPU, and the kernels round
+    # differently (with or without FMA), so a study would not replay bit for bit elsewhere.
+    x, y, z = v.tolist()
+    speed = math.sqrt(x * x + y * y + z * z)
     if speed > cap_mps:
         return v * (cap_mps / speed)
     return v

@@ -322,6 +322,50 @@ def _solve_spd(a: FloatArray, b: FloatArray) -> tuple[FloatArray, bool]:  # prag
     return b, True
 
 
+def damped_pseudoinverse_step(jac: FloatArray, task: FloatArray, damping_sq: float) -> FloatArray:
+    """dq = Jᵀ (J Jᵀ + λ² I)⁻¹ · task: the least-norm joint step [rad] toward a small Cartesian
+    step ``task`` (shape (6,), [m; rad]), for a Jacobian ``jac`` of shape (6, 7).
+
+    Computed in a compiled loop rather than with ``@`` and ``np.linalg.solve``: those call BLAS
+    and LAPACK, whose kernels are chosen by CPU and round differently, so the simulator (which
+    uses this for its contact settling) would not give the same run on another machine.
+
+    Raises:
+        numpy.linalg.LinAlgError: when J Jᵀ + λ² I is not positive definite (λ² ≤ 0 and a rank-
+            deficient J, or values that are not finite).
+    """
+    dq, solved = _damped_pseudoinverse_step(
+        np.ascontiguousarray(jac, dtype=np.float64),
+        np.array(task, dtype=np.float64).reshape(6),
+        float(damping_sq),
+    )
+    if not solved:
+        raise np.linalg.LinAlgError("damped pseudoinverse: J Jᵀ + λ² I is not positive definite")
+    return dq
+
+
+@kernel("Tuple((f8[::1], b1))(f8[:, ::1], f8[::1], f8)")
+def _damped_pseudoinverse_step(
+    jac: FloatArray, task: FloatArray, damping_sq: float
+) -> tuple[FloatArray, bool]:  # pragma: no cover
+    m, n = jac.shape
+    a = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            s = 0.0
+            for k in range(n):
+                s += jac[i, k] * jac[j, k]
+            a[i, j] = s + damping_sq if i == j else s
+    x, solved = _solve_spd(a, task)
+    dq = np.zeros(n)
+    for k in range(n):
+        s = 0.0
+        for i in range(m):
+            s += jac[i, k] * x[i]
+        dq[k] = s
+    return dq, solved
+
+
 @kernel("Tuple((f8[::1], b1))(f8[:], f8[:, :], f8[:], f8, f8, f8, f8, f8)")
 def _dls_ik(
     q: FloatArray,

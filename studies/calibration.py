@@ -372,6 +372,25 @@ def _from_unit(u: FloatArray) -> dict[str, float]:
     return out
 
 
+def _orthonormal_columns(a: FloatArray) -> FloatArray:
+    """The columns of ``a`` made orthonormal, in order (modified Gram-Schmidt, plain floats).
+
+    Not np.linalg.qr: LAPACK's kernels are chosen by CPU and round differently, and the fit's
+    first directions must be the same on every machine for ``--seed`` to reproduce the file.
+    """
+    basis: list[list[float]] = []
+    for j in range(a.shape[1]):
+        v = [float(x) for x in a[:, j]]
+        for u in basis:
+            proj = math.fsum(x * y for x, y in zip(u, v, strict=True))
+            v = [x - proj * y for x, y in zip(v, u, strict=True)]
+        norm = math.sqrt(math.fsum(x * x for x in v))
+        if not norm > 1e-12:
+            raise ValueError("the random directions are linearly dependent")
+        basis.append([x / norm for x in v])
+    return np.array(basis, dtype=np.float64).T
+
+
 def nelder_mead(
     loss: Callable[[FloatArray], float],
     start: FloatArray,
@@ -386,7 +405,7 @@ def nelder_mead(
     so the seed decides the search's first directions; the budget bounds its run time.
     """
     d = start.size
-    q, _ = np.linalg.qr(rng.normal(size=(d, d)))
+    q = _orthonormal_columns(rng.normal(size=(d, d)))
     points = [start] + [np.clip(start + step * q[:, i], 0.0, 1.0) for i in range(d)]
     used = 0
     values: list[float] = []

@@ -248,7 +248,8 @@ class MetricsAccumulator:
             if self._last_counts:
                 dt_s = t - self._last_t_s
                 self._duration_s += dt_s
-                self._distance_m += float(np.linalg.norm(ee - self._last_ee_m))
+                dx, dy, dz = (ee - self._last_ee_m).tolist()
+                self._distance_m += math.sqrt(dx * dx + dy * dy + dz * dz)
                 if self._last_counts_input:
                     self._input_time_s += dt_s
         self._last_t_s = t

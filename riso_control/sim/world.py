@@ -355,6 +355,16 @@ class Simulator:
         y = self._tcp[:3, 1]
         return math.atan2(y[1], y[0])
 
+    def _finger_axis_xy(self) -> tuple[float, float]:
+        """The fingers' closing axis (the TCP's y axis) in the table plane, unit length.
+
+        In plain floats rather than np.linalg.norm and ``@``, which go through BLAS: its kernel
+        depends on the CPU and rounds differently from one to the next.
+        """
+        yx, yy = self._tcp[:2, 1].tolist()
+        norm = max(math.sqrt(yx * yx + yy * yy), 1e-9)
+        return yx / norm, yy / norm
+
     def _between_fingers(self, o: _Obj, *, caught: bool = False) -> bool:
         """Is the object where closing fingers would take it: straddled and reached?
 
@@ -365,12 +375,12 @@ class Simulator:
         """
         if o.status != "table":
             return False
-        tcp = self._tcp[:3, 3]
-        rel = np.array([o.x - tcp[0], o.y - tcp[1]])
-        y_axis = self._tcp[:2, 1] / max(float(np.linalg.norm(self._tcp[:2, 1])), 1e-9)
-        x_axis = np.array([-y_axis[1], y_axis[0]])
-        along = float(rel @ y_axis)
-        across = float(rel @ x_axis)
+        tcp_x, tcp_y, tcp_z = self._tcp[:3, 3].tolist()
+        rx, ry = o.x - tcp_x, o.y - tcp_y
+        yx, yy = self._finger_axis_xy()
+        # The finger axis and its normal in the table plane, (yx, yy) and (−yy, yx).
+        along = rx * yx + ry * yy
+        across = -rx * yy + ry * yx
         extent = o.spec.extent_along_m(self._finger_axis_angle(), o.yaw)
         across_extent = o.spec.extent_along_m(self._finger_axis_angle() + math.pi / 2, o.yaw)
         hand = self.config.hand
@@ -381,7 +391,7 @@ class Simulator:
         fits = extent <= self.width_m and centred
         overlap_across = abs(across) <= 0.5 * (across_extent + hand.finger_width_m) - 0.004
         # Fingertips must be below the top and above the table (a little height to squeeze).
-        reached = bool(o.z + 0.004 <= tcp[2] <= o.top_z - 0.005)
+        reached = o.z + 0.004 <= tcp_z <= o.top_z - 0.005
         return fits and overlap_across and reached
 
     def _step_fingers(self, cmd: RobotCommand, dt: float, events: list[WorldEvent]) -> None:
@@ -419,15 +429,15 @@ class Simulator:
     def _push_between_fingers(self, o: _Obj, width_m: float, extent_m: float) -> None:
         """A closing finger that reaches the object's side slides it over the table toward the
         other finger: it stays within ``(width − extent) / 2`` of the centre line."""
-        tcp = self._tcp[:3, 3]
-        y_axis = self._tcp[:2, 1] / max(float(np.linalg.norm(self._tcp[:2, 1])), 1e-9)
-        along = float((o.x - tcp[0]) * y_axis[0] + (o.y - tcp[1]) * y_axis[1])
+        tcp_x, tcp_y, _ = self._tcp[:3, 3].tolist()
+        yx, yy = self._finger_axis_xy()
+        along = (o.x - tcp_x) * yx + (o.y - tcp_y) * yy
         room = max(0.0, 0.5 * (width_m - extent_m))
         if abs(along) <= room:
             return
         shift = along - math.copysign(room, along)
-        o.x -= float(shift * y_axis[0])
-        o.y -= float(shift * y_axis[1])
+        o.x -= shift * yx
+        o.y -= shift * yy
         self._table_dirty = True
 
     def _grasp_rigid(self, i: int) -> None:
@@ -668,7 +678,7 @@ class Simulator:
             return
         jac = self._jacobian()
         task = np.array([0.0, 0.0, dz_m, 0.0, 0.0, 0.0])
-        dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-8 * np.eye(6), task)
+        dq = kinematics.damped_pseudoinverse_step(jac, task, 1e-8)
         self.q = np.minimum(np.maximum(self.q + dq, kinematics.Q_MIN_RAD), kinematics.Q_MAX_RAD)
         self._update_kinematics(track=False)
         self._query_contacts()
