@@ -218,6 +218,11 @@ class ControllerConfig:
             )
         if not (math.isfinite(self.alpha_gate_margin) and 0.0 <= self.alpha_gate_margin < 1.0):
             raise ValueError(f"alpha_gate_margin must be in [0, 1), got {self.alpha_gate_margin}")
+        # (The belief's per-tick relaxation does not check these itself.)
+        if not (math.isfinite(self.forget_rate) and 0.0 <= self.forget_rate <= 1.0):
+            raise ValueError(f"forget_rate must be in [0, 1], got {self.forget_rate}")
+        if not (math.isfinite(self.belief_floor) and self.belief_floor >= 0.0):
+            raise ValueError(f"belief_floor must be ≥ 0, got {self.belief_floor}")
 
     def within_limits(self, max_speed_mps: float, max_rotation_radps: float) -> ControllerConfig:
         """These settings tightened to a rig's own limits (``rig.toml`` ``[robot]``).
@@ -433,6 +438,10 @@ class Controller:
         names = tuple(o.name for o in live)
         if names == self._names:
             return
+        if self.config.belief_floor * len(live) * len(GRASP_NAMES) > 1.0:
+            raise ValueError(
+                f"belief_floor {self.config.belief_floor} is above 1/(N·G) for {len(live)} objects"
+            )
         self._names = names
         self._in_grasp = False
         self._grasp_hypothesis = None
@@ -492,12 +501,21 @@ class Controller:
         active = cmd.active and not self.estop
         has_objects = self.belief.size > 0
         if active and has_objects:
-            nxt = grasp_pos + a_h * dt
-            post = intent.posterior_unchecked(self.belief, self._targets, grasp_pos, nxt, cfg.beta)
-            if np.isfinite(post).all():
-                self.belief = intent.relax_belief(
-                    post, self._prior, forget_rate=cfg.forget_rate, floor=cfg.belief_floor
-                )
+            # The posterior after a_H held for one period, then the drift back to the prior; a
+            # posterior that is not finite is refused and the belief kept.
+            stepped = intent.step_belief_unchecked(
+                self.belief,
+                self._targets,
+                grasp_pos,
+                a_h,
+                dt,
+                cfg.beta,
+                self._prior,
+                cfg.forget_rate,
+                cfg.belief_floor,
+            )
+            if stepped is not None:
+                self.belief = stepped
         holding = state.grasped or self.pressure_setpoint_psi < cfg.grip_threshold_psi
         force_up = float(state.wrench_ext[2])
         phase: AssistPhase = "off"
@@ -558,10 +576,11 @@ class Controller:
             # Hold still: no drift from the orientation or posture terms while idle.
             dq = np.zeros(7)
         else:
-            gain = cfg.orientation_gain_per_s
-            wx, wy, wz = kinematics.rotation_error(tcp[:3, :3], self._goal_rot).tolist()
-            twist = np.array((vx, vy, vz, gain * wx, gain * wy, gain * wz))
-            dq = kinematics.dls_ik(state.q_rad, jac, twist, dt, cfg.ik)
+            # The twist [v; k·e], e the orientation error toward the goal, through the IK.
+            dq = kinematics.dls_ik_toward(
+                state.q_rad, jac, tcp, self._goal_rot, (vx, vy, vz),
+                cfg.orientation_gain_per_s, dt, cfg.ik,
+            )  # fmt: skip
         ee = tcp[:3, 3].copy()
         ee_x, ee_y, _ = ee.tolist()
         tx0, tx1, ty0, ty1 = cfg.table_xy_m

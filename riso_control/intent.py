@@ -204,6 +204,55 @@ def _relax(
     return out
 
 
+def step_belief_unchecked(
+    belief: FloatArray,
+    targets: FloatArray,
+    grasp_pos: FloatArray,
+    a_h: FloatArray,
+    dt_s: float,
+    beta: float,
+    prior: FloatArray,
+    forget_rate: float,
+    floor: float,
+) -> FloatArray | None:
+    """One tick of the belief, for the controller's hot path: the posterior after the operator's
+    action ``a_h`` [m/s] held for ``dt_s`` (``update_belief`` with next = pos + a_h·dt), then
+    :func:`relax_belief`; ``None`` when the posterior is not finite (the caller keeps its belief).
+
+    The same arithmetic as those functions, in one compiled call: each call into a kernel costs
+    more than the maths on 15 × 3 hypotheses. No checks: the controller validates its
+    ``forget_rate`` and ``floor`` when it takes its objects.
+    """
+    out, ok = _step_belief(
+        belief, targets, grasp_pos, a_h, float(dt_s), float(beta), prior, forget_rate, floor
+    )
+    return out if ok else None
+
+
+@kernel("Tuple((f8[:, ::1], b1))(f8[:, :], f8[:, :, :], f8[:, :], f8[:], f8, f8, f8[:, :], f8, f8)")
+def _step_belief(
+    belief: FloatArray,
+    targets: FloatArray,
+    grasp_pos: FloatArray,
+    a_h: FloatArray,
+    dt_s: float,
+    beta: float,
+    prior: FloatArray,
+    forget_rate: float,
+    floor: float,
+) -> tuple[FloatArray, bool]:  # pragma: no cover
+    n_grasp = grasp_pos.shape[0]
+    nxt = np.empty((n_grasp, 3))
+    for g in range(n_grasp):
+        for k in range(3):
+            nxt[g, k] = grasp_pos[g, k] + a_h[k] * dt_s
+    post = _posterior(belief, targets, grasp_pos, nxt, beta)
+    for v in post.ravel():
+        if not math.isfinite(v):
+            return post, False
+    return _relax(post, prior, forget_rate, floor), True
+
+
 def assist_action(
     belief: npt.ArrayLike,
     targets: npt.ArrayLike,

@@ -200,6 +200,23 @@ def _grasp_frames(
     return out
 
 
+@kernel(
+    "Tuple((f8[:, ::1], f8[:, ::1], f8[:, ::1]))(f8[:], f8[:, :, ::1], f8[:, ::1], f8, f8, f8, i8)"
+)
+def _pose_jacobian_grasps(
+    q: FloatArray,
+    template: FloatArray,
+    flange_to_tcp_: FloatArray,
+    width_m: float,
+    lateral_m: float,
+    below_m: float,
+    count: int,
+) -> tuple[FloatArray, FloatArray, FloatArray]:  # pragma: no cover
+    f, tcp = _chain(q, template, flange_to_tcp_)
+    jac = _jacobian_from_frames(f, tcp[:3, 3])
+    return tcp, jac, _grasp_frames(tcp, width_m, lateral_m, below_m, count)
+
+
 @kernel("f8[::1](f8[:, :], f8[:, :])")
 def rotation_error(r_now: FloatArray, r_goal: FloatArray) -> FloatArray:  # pragma: no cover
     """Small-angle orientation error [rad] about base axes that turns ``r_now`` toward ``r_goal``.
@@ -243,6 +260,19 @@ def tcp_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The link frames (8, 4, 4) and the TCP pose (4, 4) for a (7,) float64 array the caller
     vouches for; keep the frames to get the Jacobian later without redoing the chain."""
     return _chain(q, _LINK_TEMPLATE, _FLANGE_TO_TCP)
+
+
+def tcp_pose_jacobian_grasps(
+    q: FloatArray, width_m: float, pads: PadGeometry = PadGeometry()
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The TCP pose (4, 4), its Jacobian (6, 7) and the grasp frames' positions (1 + n, 3) for a
+    (7,) float64 array the caller vouches for: :func:`tcp_frames`,
+    :func:`tcp_jacobian_from_frames` and :func:`grasp_frame_positions` in one compiled call (the
+    simulator's hot path), with the same arithmetic."""
+    return _pose_jacobian_grasps(
+        q, _LINK_TEMPLATE, _FLANGE_TO_TCP, float(width_m), pads.lateral_m, pads.below_tips_m,
+        pads.count,
+    )  # fmt: skip
 
 
 def tcp_jacobian_from_frames(frames_: FloatArray, tcp: FloatArray) -> FloatArray:
@@ -417,6 +447,70 @@ def _dls_ik(
         # Never step past a position limit.
         dq[i] = min(max(dq[i], (Q_MIN_RAD[i] - q[i]) / dt_s), (Q_MAX_RAD[i] - q[i]) / dt_s)
     return dq, solved
+
+
+def dls_ik_toward(
+    q: FloatArray,
+    jac: FloatArray,
+    tcp: FloatArray,
+    goal_rot: FloatArray,
+    v_mps: tuple[float, float, float],
+    orientation_gain_per_s: float,
+    dt_s: float,
+    config: IKConfig = IKConfig(),
+) -> FloatArray:
+    """:func:`dls_ik` for the twist [v; k·e]: the linear velocity ``v_mps`` and the
+    :func:`rotation_error` ``e`` of the TCP pose ``tcp`` (4, 4) toward ``goal_rot`` (3, 3),
+    times the gain ``k``; the same arithmetic in one compiled call (the controller's hot path).
+
+    Raises:
+        numpy.linalg.LinAlgError: as :func:`dls_ik`.
+    """
+    vx, vy, vz = v_mps
+    dq, solved = _dls_ik_toward(
+        q,
+        jac,
+        tcp,
+        goal_rot,
+        vx,
+        vy,
+        vz,
+        orientation_gain_per_s,
+        dt_s,
+        config.damping,
+        config.limit_margin_rad,
+        config.velocity_scale,
+        config.posture_gain,
+    )
+    if not solved:
+        raise np.linalg.LinAlgError("damped least squares: J W Jᵀ + λ² I is singular")
+    return dq
+
+
+@kernel(
+    "Tuple((f8[::1], b1))(f8[:], f8[:, :], f8[:, :], f8[:, :], f8, f8, f8, f8, f8, f8, f8, f8, f8)"
+)
+def _dls_ik_toward(
+    q: FloatArray,
+    jac: FloatArray,
+    tcp: FloatArray,
+    goal_rot: FloatArray,
+    vx: float,
+    vy: float,
+    vz: float,
+    gain: float,
+    dt_s: float,
+    damping: float,
+    margin_rad: float,
+    velocity_scale: float,
+    posture_gain: float,
+) -> tuple[FloatArray, bool]:  # pragma: no cover
+    e = rotation_error(tcp[:3, :3], goal_rot)
+    twist = np.empty(6)
+    twist[0], twist[1], twist[2] = vx, vy, vz
+    for j in range(3):
+        twist[3 + j] = gain * e[j]
+    return _dls_ik(q, jac, twist, dt_s, damping, margin_rad, velocity_scale, posture_gain)
 
 
 def _solve(a: FloatArray, b: FloatArray) -> FloatArray:

@@ -173,8 +173,7 @@ class Simulator:
         self._index = {o.spec.name: i for i, o in enumerate(self.objects)}
         self._kin_key: tuple[bytes, float] = (b"", -1.0)
         self._contacts_key: tuple[bytes, float] | None = None
-        self._jac: FloatArray | None = None
-        self._frames = np.zeros((8, 4, 4))
+        self._jac = np.zeros((6, 7))
         self._ref_tcp = np.eye(4)
         self._ref_grasp_pos = np.zeros((1 + config.pads.count, 3))
         self._table_dirty = True
@@ -217,13 +216,8 @@ class Simulator:
         ]
 
     def _jacobian(self) -> FloatArray:
-        """The TCP Jacobian for the state report, computed once per pose when asked for.
-
-        Like libfranka's model, which computes it on request rather than in the robot's own
-        control cycle.
-        """
-        if self._jac is None:
-            self._jac = kinematics.tcp_jacobian_from_frames(self._frames, self._ref_tcp)
+        """The TCP Jacobian for the state report (libfranka's model gives it too), computed with
+        the pose: every state report asks for it, and one compiled call for both costs less."""
         return self._jac
 
     def status_of(self, name: str) -> str | None:
@@ -310,10 +304,8 @@ class Simulator:
         key = (self.q.tobytes(), self.width_m)
         if key != self._kin_key:
             self._kin_key = key
-            self._frames, self._ref_tcp = kinematics.tcp_frames(self.q)
-            self._jac = None
-            self._ref_grasp_pos = kinematics.grasp_frame_positions(
-                self._ref_tcp, self.width_m, self.config.pads
+            self._ref_tcp, self._jac, self._ref_grasp_pos = kinematics.tcp_pose_jacobian_grasps(
+                self.q, self.width_m, self.config.pads
             )
         self._place_hand()
         if track:

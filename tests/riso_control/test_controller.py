@@ -274,3 +274,23 @@ def test_the_empty_record_has_the_shape_and_types_of_a_real_tick() -> None:
     assert empty.gripper_width_m == pytest.approx(0.08)
     # Every call is a new record: changing one's arrays cannot change another's.
     assert TickRecord.empty().q_rad is not empty.q_rad
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("forget_rate", -0.1), ("forget_rate", 1.5), ("forget_rate", float("nan")),
+     ("belief_floor", -1e-6), ("belief_floor", float("inf"))],
+)  # fmt: skip
+def test_belief_settings_out_of_range_are_refused_when_configured(field: str, value: float) -> None:
+    with pytest.raises(ValueError, match=field):
+        ControllerConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_a_belief_floor_above_one_over_the_hypotheses_is_refused_with_the_objects() -> None:
+    sim = Simulator(SPECS, LAYOUT)
+    ctl = Controller(ControllerConfig(belief_floor=0.02))  # 15 objects x 3 grasps: 1/45 = 0.022
+    ctl.set_objects(sim.object_views())
+    ctl = Controller(ControllerConfig(belief_floor=0.03))
+    with pytest.raises(ValueError, match="belief_floor"):
+        ctl.set_objects(sim.object_views())
+    assert ctl.object_names == ()

@@ -336,3 +336,38 @@ def test_pad_targets_hover_above_the_top_and_rigid_ones_reach_below_it(
 def test_grasp_targets_rejects_unknown_kind() -> None:
     with pytest.raises(ValueError):
         intent.grasp_targets(np.zeros((1, 3)), np.array([0.1]), ("suction",))
+
+
+@FAST
+@given(
+    scenes(),
+    betas,
+    hnp.arrays(np.float64, (3,), elements=st.floats(-0.3, 0.3)),
+    st.floats(0.0, 0.05),
+    st.floats(0.0, 1e-3),
+)
+def test_the_fused_belief_tick_is_the_posterior_then_the_relaxation_bit_for_bit(
+    scene: tuple[FloatArray, ...], beta: float, a_h: FloatArray, forget: float, floor: float
+) -> None:
+    belief, targets, now, _ = scene
+    assume(floor * belief.size <= 1.0)
+    dt = 0.01
+    prior = np.full(belief.shape, 1.0 / belief.size)
+    fused = intent.step_belief_unchecked(belief, targets, now, a_h, dt, beta, prior, forget, floor)
+    post = intent.posterior_unchecked(belief, targets, now, now + a_h * dt, beta)
+    expected = intent.relax_belief(post, prior, forget_rate=forget, floor=floor)
+    assert fused is not None and np.array_equal(fused, expected)
+
+
+def test_the_fused_belief_tick_refuses_a_posterior_that_is_not_finite() -> None:
+    targets = np.zeros((2, 1, 3))
+    now = np.zeros((1, 3))
+    prior = np.full((2, 1), 0.5)
+    a_h = np.full(3, 1.0)
+    nan_belief = np.array([[np.nan], [1.0]])
+    no_mass = np.zeros((2, 1))
+    for belief in (nan_belief, no_mass):
+        assert (
+            intent.step_belief_unchecked(belief, targets, now, a_h, 0.01, 100.0, prior, 0.0, 0.0)
+            is None
+        )

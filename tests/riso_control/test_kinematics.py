@@ -237,3 +237,34 @@ def test_ik_solve_still_raises_on_a_singular_system() -> None:
     singular[0, 0] = 1.0
     with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):
         kin._solve(singular, np.ones(6))
+
+
+@FAST
+@given(joint_configs(), st.floats(0.0, 0.08))
+def test_the_fused_pose_jacobian_and_grasp_frames_are_the_separate_calls_bit_for_bit(
+    q: FloatArray, width: float
+) -> None:
+    tcp, jac, grasps = kin.tcp_pose_jacobian_grasps(q, width)
+    frames, tcp_alone = kin.tcp_frames(q)
+    assert np.array_equal(tcp, tcp_alone)
+    assert np.array_equal(jac, kin.tcp_jacobian_from_frames(frames, tcp_alone))
+    assert np.array_equal(grasps, kin.grasp_frame_positions(tcp_alone, width))
+
+
+@FAST
+@given(
+    near_home(),
+    hnp.arrays(np.float64, (3,), elements=st.floats(-0.2, 0.2)),
+    near_home(),
+    st.floats(0.0, 5.0),
+)
+def test_the_fused_ik_toward_an_orientation_is_dls_ik_of_its_twist_bit_for_bit(
+    q: FloatArray, v: FloatArray, q_goal: FloatArray, gain: float
+) -> None:
+    tcp, jac = kin.tcp_jacobian(q)
+    goal = kin.tcp_pose(q_goal)[:3, :3].copy()
+    vx, vy, vz = v.tolist()
+    wx, wy, wz = kin.rotation_error(tcp[:3, :3], goal).tolist()
+    twist = np.array((vx, vy, vz, gain * wx, gain * wy, gain * wz))
+    expected = kin.dls_ik(q, jac, twist, 0.01)
+    assert np.array_equal(kin.dls_ik_toward(q, jac, tcp, goal, (vx, vy, vz), gain, 0.01), expected)
