@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # The modules that run once or more per simulated tick and hold no numba kernel (numba compiles
 # Python bytecode, which a compiled module no longer has).
 NATIVE_MODULES: tuple[str, ...] = (
+    "riso_control._floats",
     "riso_control.controller",
     "riso_control.input_mapping",
     "riso_control.physics",

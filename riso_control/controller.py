@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native, intent, kinematics
+from riso_control._floats import finite
 from riso_control.input_mapping import OperatorCommand
 from riso_control.physics import HandParams, PadParams
 from riso_control.records import FingerAction, ObjectView, RobotCommand, RobotState
@@ -417,6 +418,9 @@ class Controller:
         self.estop = False
         self._names: tuple[str, ...] = ()
         self._targets = np.zeros((0, len(GRASP_NAMES), 3))
+        # The targets again as rows of floats, (object, grasp) in row-major order, for the
+        # per-tick distance checks (a loop over floats costs less than four ufunc calls).
+        self._target_rows: list[list[float]] = []
         self._prior = np.zeros((0, len(GRASP_NAMES)))
         self.belief = np.zeros((0, len(GRASP_NAMES)))
         self._goal_rot = kinematics.tcp_pose(kinematics.Q_HOME_RAD)[:3, :3]
@@ -447,6 +451,7 @@ class Controller:
         self._grasp_hypothesis = None
         if not live:
             self._targets = np.zeros((0, len(GRASP_NAMES), 3))
+            self._target_rows = []
             self._prior = np.zeros((0, len(GRASP_NAMES)))
             self.belief = self._prior.copy()
             return
@@ -455,6 +460,7 @@ class Controller:
         self._targets = intent.grasp_targets(
             centres, heights, GRASP_KINDS, pad_hover_m=self.config.pad_hover_m
         )
+        self._target_rows = self._targets.reshape(-1, 3).tolist()
         kinds = self.config.kind_prior or {}
         rows = np.array([kinds.get(o.grasp, self.config.grasp_prior) for o in live], dtype=float)
         self._prior = rows / rows.sum()
@@ -489,10 +495,13 @@ class Controller:
         # Bound the operator's action before anything uses it: an absurd value must not reach
         # the belief (where it would underflow every likelihood) any more than the arm.
         cap_h = env.max_speed_mps
-        hx, hy, hz = np.asarray(cmd.velocity_mps, dtype=np.float64).reshape(3).tolist()
-        hx = min(max(hx, -cap_h), cap_h) if math.isfinite(hx) else 0.0
-        hy = min(max(hy, -cap_h), cap_h) if math.isfinite(hy) else 0.0
-        hz = min(max(hz, -cap_h), cap_h) if math.isfinite(hz) else 0.0
+        # Typed lists from .tolist() (which is Any to mypyc) keep the arithmetic below in C
+        # doubles instead of boxed Python floats; the numbers are the same.
+        h: list[float] = np.asarray(cmd.velocity_mps, dtype=np.float64).reshape(3).tolist()
+        hx, hy, hz = h
+        hx = min(max(hx, -cap_h), cap_h) if finite(hx) else 0.0
+        hy = min(max(hy, -cap_h), cap_h) if finite(hy) else 0.0
+        hz = min(max(hz, -cap_h), cap_h) if finite(hz) else 0.0
         h_speed = math.sqrt(hx * hx + hy * hy + hz * hz)
         if h_speed > cap_h:
             k = cap_h / h_speed
@@ -548,7 +557,8 @@ class Controller:
         if blending:
             # a = α·a_H + (1 − α)·a_R, component by component in plain floats (the same
             # operations as on the arrays).
-            rx, ry, rz = a_r.tolist()
+            r: list[float] = a_r.tolist()
+            rx, ry, rz = r
             share_r = 1.0 - alpha
             ax, ay, az = (
                 alpha * hx + share_r * rx,
@@ -559,9 +569,9 @@ class Controller:
             ax = ay = az = 0.0
         # Direct gripper control: f ← f + Δf, P ← P + ΔP, clamped to the hardware's ranges.
         # A non-finite step is ignored rather than clamped: it must not drop a held object.
-        if not self.estop and math.isfinite(cmd.d_force_n):
+        if not self.estop and finite(cmd.d_force_n):
             self.force_setpoint_n = env.clamp_force(self.force_setpoint_n + cmd.d_force_n)
-        if not self.estop and math.isfinite(cmd.d_pressure_psi):
+        if not self.estop and finite(cmd.d_pressure_psi):
             self.pressure_setpoint_psi = env.clamp_pressure(
                 self.pressure_setpoint_psi + cmd.d_pressure_psi
             )
@@ -582,7 +592,8 @@ class Controller:
                 cfg.orientation_gain_per_s, dt, cfg.ik,
             )  # fmt: skip
         ee = tcp[:3, 3].copy()
-        ee_x, ee_y, _ = ee.tolist()
+        ee_xyz: list[float] = ee.tolist()
+        ee_x, ee_y, _ = ee_xyz
         tx0, tx1, ty0, ty1 = cfg.table_xy_m
         over_table = tx0 <= ee_x <= tx1 and ty0 <= ee_y <= ty1
         command = RobotCommand(dq, self.force_setpoint_n, self.pressure_setpoint_psi, finger)
@@ -632,13 +643,16 @@ class Controller:
         if self._in_grasp and touching and self._grasp_hypothesis is not None:
             o, g = self._grasp_hypothesis
         else:
-            o, g = divmod(int(self.belief.argmax()), self.belief.shape[1])
-        target = self._targets[o, g]
-        frame = grasp_pos[g]
+            best = int(self.belief.argmax())
+            n_grasps = len(GRASP_NAMES)
+            o, g = best // n_grasps, best % n_grasps
+        frames: list[list[float]] = grasp_pos.tolist()
+        tx, ty, tz = self._target_rows[o * len(GRASP_NAMES) + g]
+        fx, fy, fz = frames[g]
         radius = cfg.grasp_phase_radius_m + (
             cfg.grasp_phase_hysteresis_m if self._in_grasp else 0.0
         )
-        dx, dy, dz = (target - frame).tolist()
+        dx, dy, dz = tx - fx, ty - fy, tz - fz
         self._in_grasp = dx * dx + dy * dy + dz * dz <= radius * radius
         self._grasp_hypothesis = (o, g) if self._in_grasp else None
         if not self._in_grasp:
@@ -646,11 +660,7 @@ class Controller:
                 # A grasp engaged away from the inferred target: the operator drives alone.
                 return "off", _ZERO3
             r2 = cfg.grasp_phase_radius_m**2
-            # (Squared distances as np.sum((targets − pos)², axis=-1) computes them, written
-            # with the ufuncs: the same numbers without the wrappers' overhead.)
-            sq = self._targets - grasp_pos
-            np.multiply(sq, sq, out=sq)
-            if float(np.minimum.reduce(np.add.reduce(sq, axis=-1), axis=None)) <= r2:
+            if _nearest_sq_m2(self._target_rows, frames) <= r2:
                 # The authors' code gives no assistance within 5 cm of an object: the reach
                 # toward the belief must not fight a contact the operator is making.
                 return "near", _ZERO3
@@ -665,7 +675,7 @@ class Controller:
         vx, vy = k * dx, k * dy
         if GRASP_KINDS[g] == "soft":
             # (c) The contact-force law along z (the authors' code), from the measured wrench.
-            if math.isfinite(force_up_n):
+            if finite(force_up_n):
                 vz = cfg.contact_force_gain_mps_per_n * (force_up_n - cfg.contact_force_setpoint_n)
                 cap_z = cfg.contact_force_max_speed_mps
                 vz = min(max(vz, -cap_z), cap_z)
@@ -685,7 +695,8 @@ class Controller:
         )
         cap = cfg.assist_max_speed_mps
         if cfg.assist_speed_match is not None:
-            hx, hy, hz = a_h.tolist()
+            h: list[float] = a_h.tolist()
+            hx, hy, hz = h
             cap = min(cap, cfg.assist_speed_match * math.sqrt(hx * hx + hy * hy + hz * hz))
         return _cap(cfg.assist_gain_per_s * displacement, cap)
 
@@ -694,10 +705,28 @@ _ZERO3: FloatArray = np.zeros(3)
 _ZERO3.flags.writeable = False
 
 
+def _nearest_sq_m2(target_rows: list[list[float]], frames: list[list[float]]) -> float:
+    """The smallest squared distance [m²] from a target to its grasp frame: target row i is
+    object i // G, grasp i % G for G frames. The same numbers as np.sum((targets − pos)²,
+    axis=-1).min() (the sum runs x, y, z in order; a NaN wins)."""
+    n_grasps = len(frames)
+    best = math.inf
+    for i, (tx, ty, tz) in enumerate(target_rows):
+        fx, fy, fz = frames[i % n_grasps]
+        dx, dy, dz = tx - fx, ty - fy, tz - fz
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < best or d2 != d2:
+            best = d2
+            if d2 != d2:
+                break
+    return best
+
+
 def _cap(v: FloatArray, cap_mps: float) -> FloatArray:
     # In plain floats, not np.dot: BLAS picks its kernel by CPU, and the kernels round
     # differently (with or without FMA), so a study would not replay bit for bit elsewhere.
-    x, y, z = v.tolist()
+    xyz: list[float] = v.tolist()
+    x, y, z = xyz
     speed = math.sqrt(x * x + y * y + z * z)
     if speed > cap_mps:
         return v * (cap_mps / speed)

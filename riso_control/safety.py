@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native
+from riso_control._floats import finite
 from riso_control.scene import SceneGeometry
 
 FloatArray = npt.NDArray[np.float64]
@@ -86,7 +87,7 @@ class SafetyEnvelope:
             # bounds always admit it (upper ≥ 0 ≥ lower) and it does not push down, so the
             # checks below would pass the zeros through unchanged (signs included).
             return (vx, vy, vz), _NO_FLAGS
-        nonfinite = not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz))
+        nonfinite = not (finite(vx) and finite(vy) and finite(vz))
         if nonfinite:
             vx = vy = vz = 0.0
         # Scaled norm: squaring a huge component must not overflow to inf.
@@ -101,10 +102,8 @@ class SafetyEnvelope:
             k = self.max_speed_mps / speed
             vx, vy, vz = vx * k, vy * k, vz * k
         # The most restrictive grasp frame decides: none may leave the box in this step. A frame
-        # already outside may move back in, never further out. (The ufuncs' own reduce rather
-        # than the array methods: the same numbers without the methods' dispatch overhead.)
-        hi_x, hi_y, hi_z = np.maximum.reduce(grasp_pos_m, axis=0).tolist()
-        lo_x, lo_y, lo_z = np.minimum.reduce(grasp_pos_m, axis=0).tolist()
+        # already outside may move back in, never further out.
+        hi_x, hi_y, hi_z, lo_x, lo_y, lo_z = _bounds(grasp_pos_m.tolist())
         m = self.box_margin_m
         (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi) = self.x_range_m, self.y_range_m, self.z_range_m
         out = []
@@ -121,7 +120,7 @@ class SafetyEnvelope:
                 clipped = True
             out.append(v)
         # An unreadable force counts as too much: without a reading, do not push down.
-        pushing = not math.isfinite(force_up_n) or force_up_n >= self.max_down_force_n
+        pushing = not finite(force_up_n) or force_up_n >= self.max_down_force_n
         guard = pushing and out[2] < 0.0
         if guard:
             out[2] = 0.0
@@ -133,12 +132,28 @@ class SafetyEnvelope:
 
     def clamp_force(self, force_n: float) -> float:
         lo, hi = self.grip_force_range_n
-        return min(max(force_n, lo), hi) if math.isfinite(force_n) else lo
+        return min(max(force_n, lo), hi) if finite(force_n) else lo
 
     def clamp_pressure(self, pressure_psi: float) -> float:
         lo, hi = self.pressure_range_psi
         # A non-finite request falls back to ambient: neither gripping nor blowing off.
-        return min(max(pressure_psi, lo), hi) if math.isfinite(pressure_psi) else 0.0
+        return min(max(pressure_psi, lo), hi) if finite(pressure_psi) else 0.0
+
+
+def _bounds(points: list[list[float]]) -> tuple[float, float, float, float, float, float]:
+    """The largest and smallest x, y and z of the points, as np.maximum/np.minimum.reduce give
+    them (a NaN wins), in plain floats: two reductions over a (3, 3) array cost more than the
+    rest of the envelope."""
+    hi_x, hi_y, hi_z = lo_x, lo_y, lo_z = points[0]
+    for x, y, z in points[1:]:
+        # `v != v` is NaN: once one is seen it stays, as in numpy.
+        hi_x = x if (x > hi_x or x != x) else hi_x
+        hi_y = y if (y > hi_y or y != y) else hi_y
+        hi_z = z if (z > hi_z or z != z) else hi_z
+        lo_x = x if (x < lo_x or x != x) else lo_x
+        lo_y = y if (y < lo_y or y != y) else lo_y
+        lo_z = z if (z < lo_z or z != z) else lo_z
+    return hi_x, hi_y, hi_z, lo_x, lo_y, lo_z
 
 
 # Compiled (riso_control/_native.py), these need their own pickling.

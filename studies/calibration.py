@@ -465,6 +465,7 @@ BEHAVIOUR_FILES = (
     "studies/protocol.py",
     "studies/riso_2023/protocol.toml",
     "studies/runner.py",
+    "riso_control/_floats.py",
     "riso_control/_jit.py",
     "riso_control/backends/base.py",
     "riso_control/backends/sim.py",

@@ -239,8 +239,14 @@ def _all_within(values: FloatArray, bounds: FloatArray | float) -> bool:
     The simulated operator asks this of a 2- or 3-vector at every snapshot; numpy's reductions
     cost far more than the comparisons on so few numbers. NaN is never within, as in numpy.
     """
-    limits = bounds.tolist() if isinstance(bounds, np.ndarray) else [bounds] * len(values)
-    return all(abs(v) < b for v, b in zip(values.tolist(), limits, strict=True))
+    # (Typed lists: .tolist() is Any to mypyc, which would box every comparison.)
+    limits: list[float] = (
+        bounds.tolist() if isinstance(bounds, np.ndarray) else [bounds] * len(values)
+    )
+    vals: list[float] = values.tolist()
+    if len(vals) != len(limits):
+        raise ValueError(f"{len(vals)} values against {len(limits)} bounds")
+    return all(abs(vals[k]) < limits[k] for k in range(len(vals)))
 
 
 class Phase(Enum):
@@ -369,7 +375,7 @@ class SimulatedOperator:
         speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         if speed < s.trust_speed_mps:
             return False
-        err = error_m.tolist()
+        err: list[float] = error_m.tolist()
         dist = math.sqrt(err[0] * err[0] + err[1] * err[1] + err[2] * err[2])
         if dist < 1e-9:
             return False
@@ -411,11 +417,12 @@ class SimulatedOperator:
         every snapshot of every simulated run.
         """
         s = self.skill
-        tol = [s.tolerance_m] * 3 if tolerance_m is None else tolerance_m.tolist()
-        err = error_m.tolist()
+        # (Typed lists: .tolist() is Any to mypyc, which would box all the arithmetic below.)
+        tol: list[float] = [s.tolerance_m] * 3 if tolerance_m is None else tolerance_m.tolist()
+        err: list[float] = error_m.tolist()
         a = math.exp(-dt_s / s.noise_tau_s)
         b = math.sqrt(1 - a * a)
-        noise = self.rng.normal(0.0, s.motor_noise, 3).tolist()
+        noise: list[float] = self.rng.normal(0.0, s.motor_noise, 3).tolist()
         for k in range(3):
             # Motor noise: an Ornstein-Uhlenbeck process, felt only while the hand is pushing.
             self._noise[k] = a * self._noise[k] + b * noise[k]
@@ -498,7 +505,7 @@ class SimulatedOperator:
         dt = t_s - prev[0]
         # A person judges motion over about a tenth of a second.
         k = min(1.0, dt / 0.1)
-        d = (frame_pos - prev[1]).tolist()
+        d: list[float] = (frame_pos - prev[1]).tolist()
         for i in range(3):
             self._seen_vel[i] += k * (d[i] / dt - self._seen_vel[i])
 

@@ -24,19 +24,25 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import ClassVar, Literal
+from typing import ClassVar, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native, kinematics, physics
+from riso_control._floats import finite
 from riso_control.catalog import ObjectSpec
 from riso_control.records import ObjectStatus, ObjectView, RobotCommand, RobotState, WorldEvent
 from riso_control.scene import Placement, SceneGeometry
 
 log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
-_DQ_MIN_RADPS = -kinematics.DQ_MAX_RADPS
+# The joint limits as floats, for the arm's step (seven floats in a loop cost less than five
+# ufunc calls on (7,) arrays, and give the same numbers: min/max and the arithmetic are exact
+# element by element).
+_DQ_MAX_RADPS: Final[tuple[float, ...]] = tuple(kinematics.DQ_MAX_RADPS.tolist())
+_Q_MIN_RAD: Final[tuple[float, ...]] = tuple(kinematics.Q_MIN_RAD.tolist())
+_Q_MAX_RAD: Final[tuple[float, ...]] = tuple(kinematics.Q_MAX_RAD.tolist())
 # A pad that touches nothing; its offset is never read, so every such entry can share it.
 _NO_OFFSET = np.zeros(2)
 _NO_OFFSET.flags.writeable = False
@@ -252,10 +258,10 @@ class Simulator:
     # --- stepping ------------------------------------------------------------------------------
     def apply(self, cmd: RobotCommand) -> None:
         """Take the command for the next step(s). A non-finite command is refused whole."""
-        # (math.isfinite over the seven floats: a third of np.isfinite(...).all()'s cost.)
-        if cmd.dq_radps.shape != (7,) or not all(map(math.isfinite, cmd.dq_radps.tolist())):
+        # (One check per float: a fraction of np.isfinite(...).all()'s cost.)
+        if cmd.dq_radps.shape != (7,) or not all(finite(v) for v in cmd.dq_radps.tolist()):
             raise ValueError("joint velocity command must be 7 finite numbers")
-        if not (math.isfinite(cmd.grip_force_n) and math.isfinite(cmd.pressure_setpoint_psi)):
+        if not (finite(cmd.grip_force_n) and finite(cmd.pressure_setpoint_psi)):
             raise ValueError("grip force and pressure setpoint must be finite")
         self._cmd = cmd
 
@@ -272,12 +278,19 @@ class Simulator:
         cmd = self._cmd
         events: list[WorldEvent] = []
         # Arm: perfect velocity tracking within the joint limits.
-        dq = np.minimum(np.maximum(cmd.dq_radps, _DQ_MIN_RADPS), kinematics.DQ_MAX_RADPS)
-        q_next = np.minimum(
-            np.maximum(self.q + dq * dt, kinematics.Q_MIN_RAD), kinematics.Q_MAX_RAD
-        )
-        self.dq = (q_next - self.q) / dt
-        self.q = q_next
+        # (Typed: .tolist() is Any to mypyc, which would box every float of the loop.)
+        q: list[float] = self.q.tolist()
+        dq_cmd: list[float] = cmd.dq_radps.tolist()
+        q_next = [0.0] * 7
+        dq_now = [0.0] * 7
+        for j in range(7):
+            dq_max = _DQ_MAX_RADPS[j]
+            dq_j = min(max(dq_cmd[j], -dq_max), dq_max)
+            q_j = min(max(q[j] + dq_j * dt, _Q_MIN_RAD[j]), _Q_MAX_RAD[j])
+            q_next[j] = q_j
+            dq_now[j] = (q_j - q[j]) / dt
+        self.dq = np.array(dq_now)
+        self.q = np.array(q_next)
         self.t_s += dt
         # Pads: first-order pressure response to the regulator.
         self.pressure_psi = physics.pressure_step(
@@ -327,9 +340,15 @@ class Simulator:
 
     def _track_vertical_motion(self) -> None:
         dt = self.config.dt_s
-        z = self._grasp_pos[:, 2].tolist()
-        vz = [(zk - prev) / dt for zk, prev in zip(z, self._prev_grasp_z, strict=True)]
-        self._accel_z = [(v - prev) / dt for v, prev in zip(vz, self._vz_prev, strict=True)]
+        rows: list[list[float]] = self._grasp_pos.tolist()
+        z = [row[2] for row in rows]
+        prev_z, prev_vz = self._prev_grasp_z, self._vz_prev
+        vz = [0.0] * len(z)
+        accel = [0.0] * len(z)
+        for k in range(len(z)):
+            vz[k] = (z[k] - prev_z[k]) / dt
+            accel[k] = (vz[k] - prev_vz[k]) / dt
+        self._accel_z = accel
         self._vz_prev = vz
         self._prev_grasp_z = z
 
@@ -353,7 +372,8 @@ class Simulator:
         In plain floats rather than np.linalg.norm and ``@``, which go through BLAS: its kernel
         depends on the CPU and rounds differently from one to the next.
         """
-        yx, yy = self._tcp[:2, 1].tolist()
+        axis: list[float] = self._tcp[:2, 1].tolist()
+        yx, yy = axis
         norm = max(math.sqrt(yx * yx + yy * yy), 1e-9)
         return yx / norm, yy / norm
 
@@ -367,7 +387,8 @@ class Simulator:
         """
         if o.status != "table":
             return False
-        tcp_x, tcp_y, tcp_z = self._tcp[:3, 3].tolist()
+        tcp_xyz: list[float] = self._tcp[:3, 3].tolist()
+        tcp_x, tcp_y, tcp_z = tcp_xyz
         rx, ry = o.x - tcp_x, o.y - tcp_y
         yx, yy = self._finger_axis_xy()
         # The finger axis and its normal in the table plane, (yx, yy) and (−yy, yx).
@@ -421,7 +442,8 @@ class Simulator:
     def _push_between_fingers(self, o: _Obj, width_m: float, extent_m: float) -> None:
         """A closing finger that reaches the object's side slides it over the table toward the
         other finger: it stays within ``(width − extent) / 2`` of the centre line."""
-        tcp_x, tcp_y, _ = self._tcp[:3, 3].tolist()
+        tcp_xyz: list[float] = self._tcp[:3, 3].tolist()
+        tcp_x, tcp_y, _ = tcp_xyz
         yx, yy = self._finger_axis_xy()
         along = (o.x - tcp_x) * yx + (o.y - tcp_y) * yy
         room = max(0.0, 0.5 * (width_m - extent_m))
@@ -485,9 +507,9 @@ class Simulator:
         cfg = self.config
         n_pads = cfg.pads.count
         table_z = cfg.scene.table_z_m
-        gp = self._ref_grasp_pos.tolist()
+        gp: list[list[float]] = self._ref_grasp_pos.tolist()
         cx, cy, cz = gp[0]
-        y_axis = self._ref_tcp[:3, 1].tolist()
+        y_axis: list[float] = self._ref_tcp[:3, 1].tolist()
         yx, yy, yz = y_axis
         half_finger = 0.5 * cfg.hand.finger_width_m
         half = 0.5 * self.width_m + half_finger
@@ -593,7 +615,8 @@ class Simulator:
         table_z = cfg.scene.table_z_m
         retract = physics.membrane_retraction_m(self.pressure_psi, cfg.pad)
         foam = cfg.pad.thickness_m
-        for k, z in enumerate(self._ref_grasp_pos[1:, 2].tolist()):
+        pad_z: list[float] = self._ref_grasp_pos[1:, 2].tolist()
+        for k, z in enumerate(pad_z):
             depth = table_z - z
             i, compression, _ = self._pad_touch_cache[k]
             if i >= 0 and compression > depth:

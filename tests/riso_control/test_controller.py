@@ -294,3 +294,27 @@ def test_a_belief_floor_above_one_over_the_hypotheses_is_refused_with_the_object
     with pytest.raises(ValueError, match="belief_floor"):
         ctl.set_objects(sim.object_views())
     assert ctl.object_names == ()
+
+
+@given(
+    st.integers(1, 15).flatmap(
+        lambda n: st.tuples(
+            hnp.arrays(
+                np.float64, (n, 3, 3), elements=st.floats(-2.0, 2.0) | st.just(float("nan"))
+            ),
+            hnp.arrays(np.float64, (3, 3), elements=st.floats(-2.0, 2.0)),
+        )
+    )
+)
+@settings(max_examples=200, deadline=None)
+def test_the_nearest_target_check_is_numpys_sum_of_squares(
+    arrays: tuple[FloatArray, FloatArray],
+) -> None:
+    """The "near an object" check in plain floats gives np.sum((targets − pos)², axis=-1).min()
+    to the bit (the controller used that expression; a NaN wins, as in numpy)."""
+    from riso_control.controller import _nearest_sq_m2
+
+    targets, frames = arrays
+    want = float(np.min(np.sum((targets - frames) ** 2, axis=-1)))
+    got = _nearest_sq_m2(targets.reshape(-1, 3).tolist(), frames.tolist())
+    assert got == want or (np.isnan(got) and np.isnan(want))

@@ -192,3 +192,27 @@ def test_force_guard_holds_the_pad_still() -> None:
         sim.step()
         heights.append(float(sim.grasp_positions[1, 2]))
     assert max(heights[-100:]) - min(heights[-100:]) < 5e-4
+
+
+@given(
+    hnp.arrays(np.float64, st.tuples(st.integers(1, 4), st.just(3)), elements=any_float),
+)
+@settings(max_examples=300, deadline=None)
+def test_the_envelopes_frame_bounds_are_numpys_reductions(points: FloatArray) -> None:
+    """The box check's largest and smallest x, y, z in plain floats are np.maximum.reduce and
+    np.minimum.reduce to the bit, a NaN included (it wins, as in numpy)."""
+    from riso_control.safety import _bounds
+
+    got = np.array(_bounds(points.tolist()))
+    want = np.concatenate([np.maximum.reduce(points, axis=0), np.minimum.reduce(points, axis=0)])
+    np.testing.assert_array_equal(got, want)
+    assert np.signbit(got).tolist() == np.signbit(want).tolist() or np.isnan(want).any()
+
+
+@given(any_float)
+def test_finite_is_math_isfinite(x: float) -> None:
+    import math
+
+    from riso_control._floats import finite
+
+    assert finite(x) is math.isfinite(x)
