@@ -199,14 +199,15 @@ def test_force_guard_holds_the_pad_still() -> None:
 )
 @settings(max_examples=300, deadline=None)
 def test_the_envelopes_frame_bounds_are_numpys_reductions(points: FloatArray) -> None:
-    """The box check's largest and smallest x, y, z in plain floats are np.maximum.reduce and
-    np.minimum.reduce to the bit, a NaN included (it wins, as in numpy)."""
+    """The box check's largest and smallest x, y, z in plain floats are np.maximum.reduce's and
+    np.minimum.reduce's, a NaN included (it wins, as in numpy). Of a 0.0 and a -0.0 either may
+    come out (numpy's SIMD reductions do not say which); the box check subtracts them from its
+    bounds, where the sign of a zero changes no result."""
     from riso_control.safety import _bounds
 
     got = np.array(_bounds(points.tolist()))
     want = np.concatenate([np.maximum.reduce(points, axis=0), np.minimum.reduce(points, axis=0)])
     np.testing.assert_array_equal(got, want)
-    assert np.signbit(got).tolist() == np.signbit(want).tolist() or np.isnan(want).any()
 
 
 @given(any_float)

@@ -89,6 +89,22 @@ def wait_state(
         time.sleep(0.05)
 
 
+def settled_pressure_psi(
+    live_server: LiveServer, run: dict[str, Any], expected_psi: float
+) -> float:
+    """The pressure setpoint once it has stepped down to ``expected_psi`` (or 5 s passed), read
+    0.5 s later so that a step too many shows too. Waiting for the steps rather than a fixed
+    time: a loaded host can deliver the last tap late."""
+    deadline = time.monotonic() + 5.0
+    while (
+        state(live_server, run)["pressure_setpoint_psi"] > expected_psi + 1e-6
+        and time.monotonic() < deadline
+    ):
+        time.sleep(0.05)
+    time.sleep(0.5)
+    return float(state(live_server, run)["pressure_setpoint_psi"])
+
+
 def test_a_held_stick_reaches_the_server_on_its_own_clock_while_the_view_renders(
     page: Any, live_server: LiveServer, run: dict[str, Any]
 ) -> None:
@@ -167,9 +183,9 @@ def test_three_80ms_bumper_taps_are_three_pressure_steps(
         tap();
     })"""
     )
-    time.sleep(0.5)
-    after = state(live_server, run)["pressure_setpoint_psi"]
-    assert after == pytest.approx(start_psi - 3 * PRESSURE_STEP_PSI, abs=1e-6), (start_psi, after)
+    expected_psi = start_psi - 3 * PRESSURE_STEP_PSI
+    after = settled_pressure_psi(live_server, run, expected_psi)
+    assert after == pytest.approx(expected_psi, abs=1e-6), (start_psi, after)
 
 
 def test_keyboard_taps_shorter_than_a_send_period_each_count(
@@ -197,9 +213,9 @@ def test_keyboard_taps_shorter_than_a_send_period_each_count(
         document.dispatchEvent(new KeyboardEvent('keyup', {code: 'KeyQ'}));
     } }"""
     )
-    time.sleep(0.5)
-    after = state(live_server, run)["pressure_setpoint_psi"]
-    assert after == pytest.approx(start_psi - 3 * PRESSURE_STEP_PSI, abs=1e-6), (start_psi, after)
+    expected_psi = start_psi - 3 * PRESSURE_STEP_PSI
+    after = settled_pressure_psi(live_server, run, expected_psi)
+    assert after == pytest.approx(expected_psi, abs=1e-6), (start_psi, after)
 
 
 def _recorded_ticks(live_server: LiveServer, run_id: int) -> list[Any]:
