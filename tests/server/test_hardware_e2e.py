@@ -227,13 +227,26 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
             # The stick held forward until the arm is 3 cm forward (``ee`` is the pose of
             # franky-sim's measured joints): it drives forward, and only forward.
             x0_m = start["ee"][0]
+            first = len(console.states)
             console.hold_until(
                 FORWARD, lambda state: state["ee"][0] - x0_m > 0.03, "the arm 3 cm forward"
             )
             moved = console.applied()
+            driving = [s for s in console.states[first:] if s["seq"] >= 1]
+            path = [(s["t_s"], s["ee"], s["velocity"]) for s in driving[::5]]
+            # What the loop commanded: forward (or nothing, on a tick whose input a loaded host
+            # let go stale), and nothing sideways or vertical, on every tick.
+            commanded = [s["velocity"] for s in driving]
+            assert any(v[0] > 0.0 for v in commanded), path
+            assert all(v[0] >= 0.0 and v[1:] == [0.0, 0.0] for v in commanded), path
+            # What the arm did. Sideways to within 30 % of the way forward; vertically to within
+            # the way forward: franky-sim tracks joint velocities with a damping-only torque law
+            # on a gravity model of its own (no position loop), and in one CI run on a loaded
+            # host its arm moved 2.6 cm vertically over this 3.2 cm drive (the commands were not
+            # recorded then; they are checked above now).
             dx, dy, dz = (e - s for e, s in zip(moved["ee"], start["ee"], strict=True))
-            assert dx > 0.03, (start["ee"], moved["ee"])
-            assert abs(dy) < 0.3 * dx and abs(dz) < 0.3 * dx, (dx, dy, dz)
+            assert dx > 0.03, (start["ee"], moved["ee"], path)
+            assert abs(dy) < 0.3 * dx and abs(dz) < dx, ((dx, dy, dz), path)
 
             # Three presses of LB, each a press and a release: the pad setpoint goes down by
             # three steps, and the lower setpoint reaches the Arduino as lower volts.
