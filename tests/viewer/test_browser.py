@@ -142,13 +142,23 @@ def test_the_consoles_3d_view_shows_the_gripper_uncovered_at_1280x800(
             controller.pressure_setpoint_psi = PadParams().pressure_min_psi
 
         ctx.loop.call(vacuum)
-        time.sleep(8.0)
-        second = _pixels(page.screenshot())
         x0, y0 = int(box["x"] + u), int(box["y"] + v)
         r = 70
         region = (slice(max(y0 - r, 0), y0 + r), slice(max(x0 - r, 0), x0 + r))
-        changed = np.abs(second[region] - first[region]).max(axis=2) > 30.0
-        assert changed.mean() > 0.005, "the gripper's pads did not change colour"
+        # Until the pads have turned, up to 60 s: the regulator's pressure reaches the viewer's
+        # process and software GL draws it, each at the pace of the host's load (8 s, a fixed
+        # wait, was overrun once in make test on a slow day).
+        deadline = time.monotonic() + 60.0
+        changed_share = 0.0
+        while changed_share <= 0.005 and time.monotonic() < deadline:
+            time.sleep(1.0)
+            second = _pixels(page.screenshot())
+            changed = np.abs(second[region] - first[region]).max(axis=2) > 30.0
+            changed_share = float(changed.mean())
+        pressure_psi = ctx.loop.station.state.pressure_psi
+        assert changed_share > 0.005, (
+            f"the gripper's pads did not change colour (regulator at {pressure_psi:.2f} psi)"
+        )
 
         # The console's Top-down toggle turns this operator's camera to look straight down.
         page.click("#view-top")
