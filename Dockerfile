@@ -20,12 +20,14 @@ COPY . /app
 # compiled here because the server's user cannot write to /app; so are the numba kernels
 # (riso_control/_jit.py), into NUMBA_CACHE_DIR, so that the server does not compile them at
 # every start.
+# The versions are constraints.txt's, as `make install` installs them (the study's numbers depend
+# on them to the last bit).
 # The per-tick modules are compiled with mypyc (riso_control/_native.py): gcc and mypy are
 # needed for that step only and leave the image with it.
-RUN pip install --editable ".${RISO_EXTRAS:+[${RISO_EXTRAS}]}" \
+RUN pip install --constraint=constraints.txt --editable ".${RISO_EXTRAS:+[${RISO_EXTRAS}]}" \
     && apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
-    && pip install "mypy>=2.0" \
+    && pip install --constraint=constraints.txt "mypy>=2.0" \
     && python scripts/build_native.py --strict \
     && pip uninstall -y mypy \
     && apt-get purge -y --auto-remove gcc libc6-dev \

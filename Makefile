@@ -4,12 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test test-markers lint bench clean
+.PHONY: install run test test-markers lint bench clean lock
 
-$(STAMP): pyproject.toml
+# The versions in constraints.txt, exactly: the study's numbers depend on them to the last bit.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --constraint=constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
 # The per-tick modules compiled with mypyc (riso_control/_native.py); it does nothing when the
@@ -46,6 +47,15 @@ test-markers: install
 		elif [ $$rc -ne 0 ]; then failed="$$failed $$marker"; fi; \
 	done; \
 	if [ -n "$$failed" ]; then echo "== failed markers:$$failed"; exit 1; fi
+
+# A deliberate upgrade: the newest versions pyproject.toml allows of its own dependencies, written
+# back to constraints.txt (its comment kept). Then re-run the golden study and the fit (README).
+lock: install
+	$(BIN)/python -m pip install --quiet --upgrade -e '.[dev]'
+	{ sed '/^[^#]/,$$d' constraints.txt; $(BIN)/python -m pip freeze --exclude-editable; } \
+		> constraints.txt.new
+	mv constraints.txt.new constraints.txt
+	touch $(STAMP)
 
 lint: install
 	$(BIN)/ruff check riso_control server studies tests

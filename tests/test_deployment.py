@@ -437,3 +437,39 @@ def test_dockerignore_keeps_what_the_image_needs_and_no_secrets() -> None:
     # The compose .env holds the admin token; the local venv would shadow the image's install.
     for name in (".env", ".venv", ".git"):
         assert _ignored(name, patterns), f".dockerignore lets {name} into the image"
+
+
+def _pins() -> dict[str, str]:
+    """constraints.txt as {normalised name: version}; every line a comment or ``name==version``."""
+    pins = {}
+    for line in (REPO_ROOT / "constraints.txt").read_text(encoding="utf-8").splitlines():
+        if not line or line.startswith("#"):
+            continue
+        name, sep, version = line.partition("==")
+        assert sep and version and not re.search(r"[<>=!~;@ ]", name + version), line
+        pins[re.sub(r"[-_.]+", "-", name).lower()] = version
+    return pins
+
+
+def test_every_dependency_is_pinned_and_both_installs_use_the_pins() -> None:
+    pyproject = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+    project = pyproject["project"]
+    requirements = list(project["dependencies"])
+    for extra in project["optional-dependencies"].values():
+        requirements += [r for r in extra if not r.startswith("riso[")]
+    # panda-python cannot share an environment with franky (pyproject.toml): it is not in the
+    # development install, so it has no pin.
+    names = {
+        re.sub(r"[-_.]+", "-", re.split(r"[\[<>=!~; ]", r, maxsplit=1)[0]).lower()
+        for r in requirements
+    } - {"panda-python"}
+    pins = _pins()
+    assert names <= pins.keys(), sorted(names - pins.keys())
+    # The numerics the golden study depends on to the last bit, by name.
+    assert {"numpy", "numba", "llvmlite", "scipy", "mypy"} <= pins.keys()
+    makefile = (REPO_ROOT / "Makefile").read_text(encoding="utf-8")
+    assert "pip install --quiet --constraint=constraints.txt -e '.[dev]'" in makefile
+    (run,) = [arguments for arguments in dockerfile_args("RUN") if "pip install" in arguments]
+    installs = run.split("pip install")[1:]
+    assert installs and all("--constraint=constraints.txt" in i.split("&&")[0] for i in installs)
+    assert not _ignored("constraints.txt", _dockerignore_patterns())
