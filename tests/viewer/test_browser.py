@@ -30,6 +30,14 @@ LAUNCH_ARGS = [
     "--no-first-run",
 ]
 ADMIN = "viewer-browser-admin-token"
+#: What lies at viewport point [x, y] of viser's page, top first: tag.class for each element,
+#: then the canvas's rectangle.
+INNER_AT_POINT_JS = """([x, y]) => {
+  const name = (e) => e.tagName + "." + String(e.className || "").slice(0, 40);
+  const rect = document.querySelector("canvas")?.getBoundingClientRect();
+  const at = document.elementsFromPoint(x, y).slice(0, 4).map(name).join(" > ");
+  return at + (rect ? ` (canvas at ${rect.x},${rect.y} ${rect.width}x${rect.height})` : "");
+}"""
 
 pytestmark = [
     pytest.mark.browser,
@@ -125,9 +133,16 @@ def test_the_consoles_3d_view_shows_the_gripper_uncovered_at_1280x800(
         top = page.evaluate("([x, y]) => document.elementFromPoint(x, y)?.id",
                             [box["x"] + u, box["y"] + v])  # fmt: skip
         assert top == "viewer", f"the console covers the gripper with #{top}"
-        inner = frame.evaluate("([x, y]) => document.elementFromPoint(x, y)?.tagName",
-                               [u, v])  # fmt: skip
-        assert inner == "CANVAS", f"viser's page covers the gripper with a {inner}"
+        # Polled, up to 30 s: on a slow host viser's page was still laying itself out after the
+        # wait above (a DIV at the point once in a .ci/run here). A covering that stays fails,
+        # named with what lies at the point and where the canvas is.
+        deadline = time.monotonic() + 30.0
+        while True:
+            inner = frame.evaluate(INNER_AT_POINT_JS, [u, v])
+            if inner.startswith("CANVAS") or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert inner.startswith("CANVAS"), f"viser's page covers the gripper: {inner}"
 
         first_png = page.screenshot(path=str(artifacts / "console_viewer_1280x800.png"))
         first = _pixels(first_png)
