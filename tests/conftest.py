@@ -14,11 +14,14 @@ from __future__ import annotations
 import faulthandler
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+import uuid
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -66,9 +69,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 HARD_TIMEOUT_FACTOR = 2.0
 #: Where the stacks go: pytest captures the process's stderr while a test runs, and a process
 #: that exits loses what was captured, so they go to a file that the Makefile prints when pytest
-#: fails (``make test``). Emptied at the start of every session.
-HANG_STACKS = ROOT / "artifacts" / "hang-stacks.txt"
+#: fails (``make test``). Emptied at the start of every session. ``RISO_HANG_STACKS`` moves it
+#: (tests/test_harness.py runs a pytest of its own, which must not empty this run's file).
+HANG_STACKS = Path(os.environ.get("RISO_HANG_STACKS", ROOT / "artifacts" / "hang-stacks.txt"))
 _hang_file: Any = None
+#: When the running test's hard bound ends (time.monotonic()), or None between tests.
+_hard_deadline: float | None = None
 
 
 def _graceful_timeout_s(item: pytest.Item) -> float:
@@ -78,22 +84,40 @@ def _graceful_timeout_s(item: pytest.Item) -> float:
     return float(item.config.getini("timeout") or 300.0)
 
 
+def _arm_hard_timer() -> None:
+    if _hard_deadline is not None:
+        remaining_s = max(_hard_deadline - time.monotonic(), 0.001)
+        faulthandler.dump_traceback_later(remaining_s, exit=True, file=_hang_file or sys.__stderr__)
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    global _hard_deadline
     hard_s = HARD_TIMEOUT_FACTOR * _graceful_timeout_s(item)
     if _hang_file is not None:
         _hang_file.seek(0)
         _hang_file.truncate()
         _hang_file.write(f"{item.nodeid} ran past {hard_s:.0f} s: the stack of every thread\n")
         _hang_file.flush()
-    faulthandler.dump_traceback_later(hard_s, exit=True, file=_hang_file or sys.__stderr__)
+    _hard_deadline = time.monotonic() + hard_s
+    _arm_hard_timer()
     try:
         yield
     finally:
+        _hard_deadline = None
         faulthandler.cancel_dump_traceback_later()
         if _hang_file is not None:
             _hang_file.seek(0)
             _hang_file.truncate()
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_exception_interact() -> None:
+    """Re-arm the hard bound after a failure. pytest's faulthandler plugin cancels the process's
+    one faulthandler timer whenever a setup or a call fails (and pytest-timeout its own), so the
+    failed test's teardown ran unbounded: a teardown that then hung (a browser test's server, a
+    Chromium left spinning) waited out CI's 90 minutes with only the header in the file."""
+    _arm_hard_timer()
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
@@ -261,6 +285,85 @@ def franky_sim(franky_sim_server: str) -> str:
                 raise
             log.warning("homing franky-sim, attempt %d of %d: %s", attempt, HOMING_ATTEMPTS, exc)
     return franky_sim_server
+
+
+def _proc_stat(pid: int) -> tuple[int, int, str] | None:
+    """A process's parent, start time (clock ticks since boot) and state letter from /proc, or
+    None once it has gone."""
+    try:
+        text = (Path("/proc") / str(pid) / "stat").read_text()
+    except OSError:
+        return None
+    # The name (field 2) may hold spaces and parentheses: the fields after its last ")".
+    fields = text.rpartition(")")[2].split()
+    return int(fields[1]), int(fields[19]), fields[0]
+
+
+def _process_tree(root_pid: int) -> list[tuple[int, int]]:
+    """``root_pid`` and every process descended from it, each as (pid, start time)."""
+    children: dict[int, list[tuple[int, int]]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and (stat := _proc_stat(int(entry.name))) is not None:
+            children.setdefault(stat[0], []).append((int(entry.name), stat[1]))
+    root = _proc_stat(root_pid)
+    if root is None:
+        return []
+    tree, frontier = [], [(root_pid, root[1])]
+    while frontier:
+        node = frontier.pop()
+        tree.append(node)
+        frontier.extend(children.get(node[0], ()))
+    return tree
+
+
+def _pids_with_argument(argument: str) -> list[int]:
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if argument.encode() in cmdline.read_bytes().split(b"\0"):
+                found.append(int(cmdline.parent.name))
+        except OSError:
+            continue
+    return found
+
+
+@contextmanager
+def launch_chromium(driver: Any, args: Sequence[str], *, tag: str | None = None) -> Iterator[Any]:
+    """Debian's Chromium from the session's Playwright driver, and its whole process tree
+    killed when the block ends, whatever happened in it.
+
+    A 3D-view test's Chromium (its zygote and a renderer on software GL) was seen here at full
+    load on both cores for over 20 minutes of a ``make test`` that then never ended, failing
+    tests that ran beside it. Whether its close failed or never ran, a test's browser must not
+    outlive the test: it is tagged with an argument of its own, found by it in /proc, and every
+    process under it is sent SIGKILL after ``browser.close()``. ``tag``: that argument, when
+    the caller wants to find the processes itself.
+    """
+    tag = tag or f"--riso-test-browser={uuid.uuid4().hex}"
+    browser = driver.chromium.launch(executable_path=CHROMIUM, args=[*args, tag], timeout=60_000)
+    try:
+        yield browser
+    finally:
+        tree = [pid for root in _pids_with_argument(tag) for pid in _process_tree(root)]
+        try:
+            browser.close()
+        except Exception as exc:  # the kill below must still run
+            log.warning("closing the test's Chromium failed: %r", exc)
+        for pid, started in tree:
+            if _alive(pid, started):
+                with suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+        # SIGKILL is delivered, not done: the block ends when they are gone (or wait to be reaped).
+        deadline = time.monotonic() + 10.0
+        while any(_alive(*node) for node in tree) and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+
+def _alive(pid: int, started: int) -> bool:
+    """Whether the process of that number and start time still runs (not ended, not a zombie;
+    a number the system has given to a new process since is not it)."""
+    stat = _proc_stat(pid)
+    return stat is not None and stat[1] == started and stat[2] != "Z"
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,7 @@ import pytest
 
 from server.context import ServerContext
 from server.viewer.process import ViewerProcess
-from tests.conftest import CHROMIUM
+from tests.conftest import CHROMIUM, launch_chromium
 from tests.viewer.conftest import REPO_ROOT, server_with_view
 
 LAUNCH_ARGS = [
@@ -90,8 +90,7 @@ def test_the_consoles_3d_view_shows_the_gripper_uncovered_at_1280x800(
     artifacts = REPO_ROOT / "artifacts"
     artifacts.mkdir(exist_ok=True)
     # WebGL in software: its own Chromium from the session's Playwright driver.
-    browser = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-    try:
+    with launch_chromium(playwright_driver, LAUNCH_ARGS) as browser:
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.goto(f"{base_url}/console?token={operator_token}")
         frame_el = page.wait_for_selector("#viewer:not(.hidden)", timeout=60_000)
@@ -190,8 +189,6 @@ def test_the_consoles_3d_view_shows_the_gripper_uncovered_at_1280x800(
         pressed = page.get_attribute("#view-top", "aria-pressed")
         assert down > 0.99, f"the camera did not turn top-down ({down:.3f}, {pressed})"
         page.screenshot(path=str(artifacts / "console_viewer_1280x800_top.png"))
-    finally:
-        browser.close()
 
 
 def test_the_dashboard_opens_the_3d_view_with_replay_for_the_experimenter(
@@ -200,8 +197,7 @@ def test_the_dashboard_opens_the_3d_view_with_replay_for_the_experimenter(
     ctx, base_url, _, app = console_server
     viewer = ctx.viewer
     assert isinstance(viewer, ViewerProcess)
-    browser = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-    try:
+    with launch_chromium(playwright_driver, LAUNCH_ARGS) as browser:
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.goto(f"{base_url}/dashboard")
         page.get_by_label("Admin token").fill(ADMIN)
@@ -242,5 +238,3 @@ def test_the_dashboard_opens_the_3d_view_with_replay_for_the_experimenter(
             time.sleep(0.3)
         assert not any(c["role"] == "admin" for c in viewer.status()["clients"])
         assert page.locator("#dash-view").is_hidden()
-    finally:
-        browser.close()

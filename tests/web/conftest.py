@@ -23,7 +23,7 @@ from server.app import create_app
 from server.bench.console import CHROMIUM_ARGS as BENCH_CHROMIUM_ARGS
 from server.config import Settings
 from server.context import build_context
-from tests.conftest import CHROMIUM
+from tests.conftest import launch_chromium
 
 #: The flags `riso bench --only console` launches the same browser with.
 CHROMIUM_ARGS = list(BENCH_CHROMIUM_ARGS)
@@ -115,11 +115,8 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
 
 @pytest.fixture(scope="session")
 def browser(playwright_driver: Any) -> Iterator[Any]:
-    instance = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-    try:
+    with launch_chromium(playwright_driver, CHROMIUM_ARGS) as instance:
         yield instance
-    finally:
-        instance.close()
 
 
 @pytest.fixture

@@ -23,7 +23,7 @@ import pytest
 
 from server.context import ServerContext
 from server.viewer.process import ViewerProcess
-from tests.conftest import CHROMIUM
+from tests.conftest import CHROMIUM, launch_chromium
 from tests.viewer.conftest import server_with_view
 
 pytestmark = [
@@ -87,8 +87,7 @@ def test_a_held_stick_reaches_the_server_on_its_own_clock_with_the_real_view_on(
     ctx, base_url, api, run = served
     viewer = ctx.viewer
     assert isinstance(viewer, ViewerProcess)
-    browser = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-    try:
+    with launch_chromium(playwright_driver, LAUNCH_ARGS) as browser:
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.add_init_script(PROBES)
         page.goto(f"{base_url}/console?token={run['operator_token']}",
@@ -173,8 +172,6 @@ def test_a_held_stick_reaches_the_server_on_its_own_clock_with_the_real_view_on(
         # The frames drove the arm (forward, until the workspace's edge stops it).
         end_x_m = api.get(f"/api/runs/{run['id']}/state").json()["ee"][0]
         assert end_x_m - start_x_m > 0.05, "the held stick must drive the arm forward"
-    finally:
-        browser.close()
 
 
 def ctx_view_port(api: httpx.Client, base_url: str) -> int:
