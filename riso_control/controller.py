@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 Mode = Literal["human", "shared"]
 GRASP_NAMES: tuple[str, ...] = ("rigid", "soft_1", "soft_2")
+_N_GRASPS = len(GRASP_NAMES)
 GRASP_KINDS: tuple[str, ...] = ("rigid", "soft", "soft")
 
 
@@ -643,11 +644,10 @@ class Controller:
         if self._in_grasp and touching and self._grasp_hypothesis is not None:
             o, g = self._grasp_hypothesis
         else:
-            best = int(self.belief.argmax())
-            n_grasps = len(GRASP_NAMES)
-            o, g = best // n_grasps, best % n_grasps
+            # The belief is (object, grasp) flattened row by row.
+            o, g = divmod(int(self.belief.argmax()), _N_GRASPS)
         frames: list[list[float]] = grasp_pos.tolist()
-        tx, ty, tz = self._target_rows[o * len(GRASP_NAMES) + g]
+        tx, ty, tz = self._target_rows[o * _N_GRASPS + g]
         fx, fy, fz = frames[g]
         radius = cfg.grasp_phase_radius_m + (
             cfg.grasp_phase_hysteresis_m if self._in_grasp else 0.0
