@@ -231,7 +231,11 @@ def _home_franky_sim(host: str) -> None:
     """Move franky-sim's arm to its start posture, wait until it settles there, open the hand."""
     import franky
 
-    robot = franky.Robot(host, realtime_config=franky.RealtimeConfig.Ignore)
+    from riso_control.drivers.franka import _scheduling_kept
+
+    # The test process's main thread must not become a real-time one (see _scheduling_kept).
+    with _scheduling_kept():
+        robot = franky.Robot(host, realtime_config=franky.RealtimeConfig.Ignore)
     robot.recover_from_errors()
     robot.relative_dynamics_factor = 0.3
     # Asynchronous, and every wait below bounded: a blocking franky call waits inside libfranka,
@@ -254,7 +258,8 @@ def _home_franky_sim(host: str) -> None:
         time.sleep(0.01)
     if not robot.join_motion(HOMING_WALL_S):
         pytest.fail(f"franky-sim's homing motion did not end within {HOMING_WALL_S} s")
-    gripper = franky.Gripper(host)
+    with _scheduling_kept():
+        gripper = franky.Gripper(host)
     opening = gripper.move_async(gripper.max_width, 0.1)
     if not opening.wait(HOMING_WALL_S):
         pytest.fail(f"franky-sim's hand did not answer an open command within {HOMING_WALL_S} s")
@@ -285,6 +290,27 @@ def franky_sim(franky_sim_server: str) -> str:
                 raise
             log.warning("homing franky-sim, attempt %d of %d: %s", attempt, HOMING_ATTEMPTS, exc)
     return franky_sim_server
+
+
+@pytest.fixture(autouse=True)
+def _scheduling_stays_normal() -> Iterator[None]:
+    """Fail a test that leaves the test process's thread at another scheduling policy or
+    priority (and put it back). A real-time main thread hands its policy to every thread and
+    process started after it: a Chromium of a later test then ran at SCHED_FIFO 99 and starved
+    the whole run, the hard bound's watchdog included (riso_control.drivers.franka
+    ._scheduling_kept)."""
+    if not hasattr(os, "sched_getscheduler"):
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    yield
+    after = os.sched_getscheduler(0), os.sched_getparam(0)
+    if after != (policy, param):
+        os.sched_setscheduler(0, policy, param)
+        pytest.fail(
+            f"the test left its thread at scheduling policy {after[0]}, priority"
+            f" {after[1].sched_priority} (it started at {policy}, {param.sched_priority})"
+        )
 
 
 def _proc_stat(pid: int) -> tuple[int, int, str] | None:
@@ -333,10 +359,11 @@ def launch_chromium(driver: Any, args: Sequence[str], *, tag: str | None = None)
     killed when the block ends, whatever happened in it.
 
     A 3D-view test's Chromium (its zygote and a renderer on software GL) was seen here at full
-    load on both cores for over 20 minutes of a ``make test`` that then never ended, failing
-    tests that ran beside it. Whether its close failed or never ran, a test's browser must not
-    outlive the test: it is tagged with an argument of its own, found by it in /proc, and every
-    process under it is sent SIGKILL after ``browser.close()``. ``tag``: that argument, when
+    load on both cores for over 20 minutes of a ``make test`` that then never ended. The cause
+    was its real-time priority, inherited from a main thread franky had raised (see
+    ``_scheduling_stays_normal``); whatever the cause, a test's browser must not outlive the
+    test: it is tagged with an argument of its own, found by it in /proc, and every process
+    under it is sent SIGKILL after ``browser.close()``. ``tag``: that argument, when
     the caller wants to find the processes itself.
     """
     tag = tag or f"--riso-test-browser={uuid.uuid4().hex}"

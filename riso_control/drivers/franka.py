@@ -26,9 +26,11 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, suppress
 from typing import Any, Literal
 
 import numpy as np
@@ -57,6 +59,34 @@ STOP_JOIN_TIMEOUT_S = 2.0
 
 def _import_franky() -> Any:
     return import_sdk("franky", device="the Franka arm", package="franky-control", extra="franka")
+
+
+@contextmanager
+def _scheduling_kept() -> Iterator[None]:
+    """Give the calling thread back its scheduling policy and priority after a franky call.
+
+    Constructing a franky ``Robot`` sets the calling thread to SCHED_FIFO at priority 99, also
+    with ``RealtimeConfig.Ignore`` wherever the process may do so (measured against franky-sim,
+    franky-control 2.0.0, as root: policy 0 to 1, priority 0 to 99; a lab that follows Franka's
+    set-up guide gives its users that right). Threads and processes inherit both from the thread
+    that starts them, so every one started after the connection (the server's writers, the
+    viewer's process, a browser launched from a test) ran at real-time priority too, where a
+    busy one starves all the others: a Chromium on software GL held both cores this way for
+    20 minutes here, the control loop's neighbours and the test run's own watchdog with them.
+    The caller needs none of it: libfranka raises its control loop's own thread when the
+    configuration asks for real time (``ControlLoopBase``'s constructor).
+    """
+    if not hasattr(os, "sched_getscheduler"):  # not Linux: nothing to keep
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            # Lowering one's own priority needs no privilege.
+            with suppress(OSError):
+                os.sched_setscheduler(0, policy, param)
 
 
 class FrankaArm(Arm):
@@ -110,7 +140,8 @@ class FrankaArm(Arm):
         franky = _import_franky()
         rt = franky.RealtimeConfig.Enforce if self.realtime else franky.RealtimeConfig.Ignore
         try:
-            robot = franky.Robot(self.host, realtime_config=rt)
+            with _scheduling_kept():
+                robot = franky.Robot(self.host, realtime_config=rt)
             robot.relative_dynamics_factor = self.relative_dynamics_factor
         except franky.IncompatibleVersionException as exc:
             raise DeviceError(
@@ -273,7 +304,8 @@ class FrankaHand(Gripper):
             return
         franky = _import_franky()
         try:
-            self._gripper = franky.Gripper(self.host)
+            with _scheduling_kept():
+                self._gripper = franky.Gripper(self.host)
             self.max_width_m = float(self._gripper.max_width) or self.max_width_m
         except (franky.Exception, RuntimeError) as exc:
             raise DeviceError(f"{self.name}: cannot connect: {exc}") from exc

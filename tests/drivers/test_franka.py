@@ -10,7 +10,9 @@ exercises the real recovery command. The ``franky_sim`` fixture is in ``tests/co
 
 from __future__ import annotations
 
+import os
 import sys
+import threading
 import time
 from types import SimpleNamespace
 from typing import Any
@@ -35,6 +37,21 @@ def _wait_robot_time(arm: FrankaArm, t_s: float, wall_timeout_s: float = 5.0) ->
 
 @pytest.mark.franky_sim
 @pytest.mark.timeout(180)
+def test_connecting_leaves_the_calling_thread_at_its_own_scheduling(franky_sim: str) -> None:
+    # franky's Robot constructor makes its caller a SCHED_FIFO 99 thread, and everything that
+    # thread starts later inherits it (riso_control.drivers.franka._scheduling_kept).
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    with FrankaArm(franky_sim) as arm, FrankaHand(franky_sim) as hand:
+        assert arm.read_state().q_rad.shape == (7,)
+        assert hand.max_width_m > 0.0
+        assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+        child = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+        seen: list[int] = []
+        child.start()
+        child.join()
+        assert seen == [before[0]], "a thread started after the connection changed policy"
+
+
 def test_arm_streams_stops_by_itself_recovers_and_the_hand_grasps(franky_sim: str) -> None:
     with FrankaArm(franky_sim, relative_dynamics_factor=0.2) as arm:
         s0 = arm.read_state()
