@@ -45,8 +45,8 @@ def test_connecting_leaves_the_calling_thread_at_its_own_scheduling(franky_sim: 
         assert arm.read_state().q_rad.shape == (7,)
         assert hand.max_width_m > 0.0
         assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
-        child = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
         seen: list[int] = []
+        child = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
         child.start()
         child.join()
         assert seen == [before[0]], "a thread started after the connection changed policy"
