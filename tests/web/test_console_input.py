@@ -15,6 +15,7 @@ its own origin.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -41,6 +42,33 @@ RECENT_S = 3.0
 #: The scripted pad, with the console's own drawing held to 1 frame/s (the issue's rate with
 #: the software-rendered view): any input that waited for a frame would arrive at 1 frame/s.
 CONTROLLED_GAMEPAD = controlled_gamepad_script(slow_frames=True)
+
+#: A page script logging the console's socket traffic: each input frame as it left
+#: (``[seq, t_ms, button values...]``, ``window.__sentFrames``) and, for each state message,
+#: when it arrived and the last input seq the server's loop had applied (``window.__acks``).
+FRAME_LOG = """
+(() => {
+  window.__sentFrames = []; window.__acks = [];
+  const Native = window.WebSocket;
+  window.WebSocket = class extends Native {
+    constructor(...args) {
+      super(...args);
+      this.addEventListener("message", (e) => {
+        let m;
+        try { m = JSON.parse(e.data); } catch { return; }
+        if (m.type !== "state" || !Number.isInteger(m.seq)) return;
+        window.__acks.push([performance.now(), m.seq]);
+      });
+    }
+    send(data) {
+      let m = {};
+      try { m = JSON.parse(data); } catch {}
+      if (m.type === "gamepad") window.__sentFrames.push([m.seq, m.t_ms, ...m.buttons]);
+      return super.send(data);
+    }
+  };
+})();
+"""
 
 
 @pytest.fixture
@@ -244,6 +272,7 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
     held trigger is time, not frames. On a quiet machine the two give 40 N per second held; on
     a starved one (CI once ran the loop at 75 % of its ticks) they still hold exactly.
     """
+    page.add_init_script(FRAME_LOG)
     _open_with_view(page, live_server, run)
     before = state(live_server, run)["force_n"]
     # RT raises the force; from high up, LT lowers it, so the clamp never cuts the change short.
@@ -251,15 +280,31 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
     button, sign = (7, 1.0) if before <= 70.0 - 44.0 else (6, -1.0)
     assert sign > 0 or before >= 44.0, f"no room for a 40 N change from {before} N"
     # The hold as the page really timed it (a loaded machine fires a 1 s timer late).
-    held_ms = page.evaluate(
+    pressed_ms, released_ms = page.evaluate(
         f"""() => new Promise((done) => {{
         window.__press({button}, 1);
         const t0 = performance.now();
-        setTimeout(() => {{ window.__press({button}, 0); done(performance.now() - t0); }}, 1000);
+        setTimeout(() => {{ window.__press({button}, 0); done([t0, performance.now()]); }}, 1000);
     }})"""
     )
     time.sleep(0.5)
     live_server.finish(run["id"])  # the run's samples are all stored once it has finished
+    sent, acks = page.evaluate("[window.__sentFrames, window.__acks]")
+
+    # The console's part, on the page: the first frame to carry the press and the first to carry
+    # the release went out within one send gap of the page's own press and release.
+    press = next(f for f in sent if f[1] >= pressed_ms and f[2 + button] >= 0.5)
+    release = next(f for f in sent if f[1] >= released_ms and f[2 + button] < 0.5)
+    during = [f for f in sent if press[0] <= f[0] < release[0]]
+    assert all(f[2 + button] >= 0.5 for f in during), "the page sent the hold with gaps"
+    times_ms = [f[1] for f in sent]
+    gap_ms = max(b - a for a, b in itertools.pairwise(times_ms))
+    assert press[1] - pressed_ms <= gap_ms and release[1] - released_ms <= gap_ms
+    # Input tied to drawing (1 frame/s here) sends one or two frames in a 1 s hold.
+    held_ms = released_ms - pressed_ms
+    assert len(during) >= 0.25 * SEND_HZ * held_ms / 1000.0, (
+        f"the page sent {len(during)} frames over a {held_ms:.0f} ms hold"
+    )
 
     ticks = _recorded_ticks(live_server, run["id"])
     held = [i for i, r in enumerate(ticks) if unpack_f32(r.buttons)[button] >= 0.5]
@@ -276,10 +321,23 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
     period_s = live_server.ctx.loop.period_s
     held_s = ticks[last + 1].t_s - ticks[first].t_s
     worst_dt_s = max(r.loop_dt_s for r in ticks[first : last + 2])
-    # Press and release each reach the server one poll and one socket hop after the page acted;
-    # the two delays mostly cancel. A tick starts late by at most the worst measured period.
-    assert held_s == pytest.approx(held_ms / 1000.0, abs=3 / SEND_HZ + worst_dt_s), (
-        f"the server saw a {held_s * 1e3:.0f} ms hold; the page held {held_ms:.0f} ms"
+
+    # The server's part of the timing: it held the trigger from the tick that applied the press
+    # frame to the one that applied the release, so its hold is the page's sent one plus the
+    # release's delivery minus the press's. Each delivery (socket, event loop, the loop's next
+    # tick) is at least 0 and at most the time until the page saw the frame applied (the state
+    # stream names the last seq the loop applied): a fixed tolerance flaked both ways on a
+    # loaded machine (the server saw 797 and 1150 ms of 1003 ms holds).
+    def delivery_bound_s(frame: list[float]) -> float:
+        acked_ms = next(t for t, seq in acks if seq >= frame[0])
+        return (acked_ms - frame[1]) / 1000.0
+
+    sent_hold_s = (release[1] - press[1]) / 1000.0
+    low_s = sent_hold_s - delivery_bound_s(press) - worst_dt_s
+    high_s = sent_hold_s + delivery_bound_s(release) + worst_dt_s
+    assert low_s <= held_s <= high_s, (
+        f"the server saw a {held_s * 1e3:.0f} ms hold; the page sent {sent_hold_s * 1e3:.0f} ms "
+        f"(bounds from the frames' delivery: {low_s * 1e3:.0f}-{high_s * 1e3:.0f} ms)"
     )
     # Only held ticks change the force: a stale tick holds it.
     expected_n = sum(FORCE_RATE_NPS * min(max(ticks[i].loop_dt_s, 0.0), 5 * period_s) for i in held)
@@ -288,7 +346,9 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
         f"force changed {change_n:.2f} N over {len(held)} held ticks (expected {expected_n:.2f})"
     )
     print(
-        f"held {held_ms:.0f} ms; the server saw {held_s * 1e3:.0f} ms over {len(held)} ticks; "
+        f"held {held_ms:.0f} ms, sent {sent_hold_s * 1e3:.0f} ms over {len(during)} frames; the "
+        f"server saw {held_s * 1e3:.0f} ms ({low_s * 1e3:.0f}-{high_s * 1e3:.0f}) over "
+        f"{len(held)} ticks; "
         f"force {change_n:+.1f} N (the documented rate over the hold: "
         f"{FORCE_RATE_NPS * held_ms / 1000:.1f} N)"
     )
