@@ -12,8 +12,19 @@ def _r(x: float, nd: int = 4) -> float:
     return round(float(x), nd)
 
 
-def state_message(view: LoopView) -> StateMessage:
+def state_message(view: LoopView, *, console_id: int | None = None) -> StateMessage:
+    """The state as one client sees it.
+
+    Args:
+        console_id: the operator socket the message is for. Its ``seq`` is then the last of that
+            socket's own frames the loop applied, or -1 while none has been: every console
+            numbers its frames from 1, so the loop's last seq from another socket (the previous
+            participant's tab, a tab that was taken over) would tell this console its frames had
+            been applied when they had not. ``None`` (the REST state) gives the loop's last seq,
+            whoever sent it.
+    """
     tick = view.tick
+    seq = view.seq if console_id is None or view.seq_console == console_id else -1
     objects = [
         {
             "name": o.name,
@@ -26,7 +37,7 @@ def state_message(view: LoopView) -> StateMessage:
     ]
     if tick is None:
         return StateMessage(
-            seq=view.seq,
+            seq=seq,
             t_s=0.0,
             ee=[0.0, 0.0, 0.0],
             velocity=[0.0, 0.0, 0.0],
@@ -45,7 +56,7 @@ def state_message(view: LoopView) -> StateMessage:
     r = tick.record
     trial: dict[str, Any] | None = view.trial
     return StateMessage(
-        seq=view.seq,
+        seq=seq,
         # While a run records, its own clock (seconds since it started, as in its samples).
         t_s=_r(r.t_s if view.run_t_s is None else view.run_t_s, 3),
         ee=[_r(v) for v in r.ee_m],

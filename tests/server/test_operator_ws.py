@@ -282,6 +282,39 @@ def test_a_malformed_frame_gets_an_error_and_changes_nothing(
     assert after["estop"] is False
 
 
+def test_each_console_is_told_only_of_its_own_frames_applied(served: Served) -> None:
+    """Every console numbers its frames from 1, so the ``seq`` in its state is the last of its own
+    frames the loop applied, -1 before any: the last participant's tab (which had sent more
+    frames) or the tab that controls the run must not tell it that its input arrived.
+    The REST state, for the experimenter, names the loop's last seq whoever sent it."""
+    url = served.ws_url(served.run["operator_token"])
+    state_url = f"/api/runs/{served.run['id']}/state"
+    first = Operator(connect(url, open_timeout=5))
+    try:
+        wait_until(lambda: bool(first.controls), "the first tab's role")
+        assert first.controls[0]["role"] == "controller"
+        first.ws.send(gamepad_frame(5000, NEUTRAL))
+        wait_until(lambda: first.latest()["seq"] == 5000, "the first tab's frame applied")
+        viewer = Operator(connect(url, open_timeout=5))
+        try:
+            wait_until(lambda: len(viewer.states) >= 3, "the watching tab's states")
+            assert {s["seq"] for _, s in viewer.states} == {-1}
+        finally:
+            viewer.close()
+    finally:
+        first.close()
+    second = Operator(connect(url, open_timeout=5))
+    try:
+        wait_until(lambda: len(second.states) >= 3, "the next tab's states")
+        assert {s["seq"] for _, s in second.states} == {-1}
+        assert served.api.get(state_url).json()["seq"] == 5000
+        second.ws.send(gamepad_frame(1, NEUTRAL))
+        wait_until(lambda: second.latest()["seq"] == 1, "the next tab's own first frame applied")
+        assert served.api.get(state_url).json()["seq"] == 1
+    finally:
+        second.close()
+
+
 def test_the_arm_stops_within_250_ms_of_the_socket_closing(
     served: Served, operator: Operator
 ) -> None:

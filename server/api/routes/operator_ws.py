@@ -253,6 +253,6 @@ async def _send_states(
             told = role
         view = ctx.loop.view
         if view.run_id == run_id or view.run_id is None:
-            message = state_message(view).model_dump_json()
+            message = state_message(view, console_id=console_id).model_dump_json()
             await websocket.send_text(message)
         await asyncio.sleep(period)
