@@ -24,7 +24,7 @@ def state_message(view: LoopView, *, console_id: int | None = None) -> StateMess
             whoever sent it.
     """
     tick = view.tick
-    seq = view.seq if console_id is None or view.seq_console == console_id else -1
+    seq = view.seq if console_id is None or view.seq_console_id == console_id else -1
     objects = [
         {
             "name": o.name,

@@ -89,7 +89,7 @@ class LoopView:
     objects: tuple[Any, ...] = ()
     #: The socket whose frame ``seq`` is (``None`` for an in-process source or none yet). Each
     #: console numbers its own frames from 1, so a seq alone does not say whose it is.
-    seq_console: int | None = None
+    seq_console_id: int | None = None
     #: The trial under way, if any: index, object (once lifted) and start time [s].
     trial: dict[str, Any] | None = None
     #: Storage faults the operator must see now (from the sample writer).
@@ -163,7 +163,7 @@ class ControlLoop:
         self.console = ConsoleStatus()
         self._input: InputSample | None = None
         self._applied_seq = -1
-        self._applied_console: int | None = None
+        self._applied_console_id: int | None = None
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = (
             queue.SimpleQueue()
         )
@@ -540,11 +540,11 @@ class ControlLoop:
         presses = self._take_presses(latest)
         sample = self._fresh_input(now, latest) if latest is not None else None
         if sample is not None and (sample.console_id, sample.seq) != (
-            self._applied_console,
+            self._applied_console_id,
             self._applied_seq,
         ):
             self._applied_seq = sample.seq
-            self._applied_console = sample.console_id
+            self._applied_console_id = sample.console_id
             self.stats.add_latency(now - sample.arrived_s)
         snapshot = None
         if sample is not None:
@@ -596,7 +596,7 @@ class ControlLoop:
             run_status=active.status if active else "idle",
             seq=self._applied_seq,
             input_fresh=input_fresh,
-            seq_console=self._applied_console,
+            seq_console_id=self._applied_console_id,
             objects=objects,
             trial=trial,
             alerts=self.writer.alerts,

@@ -326,12 +326,9 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
     # frame to the one that applied the release, so its hold is the page's sent one plus the
     # release's delivery minus the press's. Each delivery (socket, event loop, the loop's next
     # tick) is at least 0 and at most the time until the page saw the frame applied (the state
-    # stream names the last seq the loop applied): a fixed tolerance flaked both ways on a
-    # loaded machine (the server saw 797 and 1150 ms of 1003 ms holds).
-    # (The state stream names this socket's own frames only: in a full run of the suite an
-    # earlier test's console had sent more frames than this one, and its last seq, which the
-    # stream used to carry until this console's first frame was applied, made this bound
-    # negative.)
+    # stream names the last of this socket's frames the loop applied; before it did, an earlier
+    # test's console made this bound negative): a fixed tolerance flaked both ways on a loaded
+    # machine (the server saw 797 and 1150 ms of 1003 ms holds).
     def delivery_bound_s(frame: list[float]) -> float:
         acked_ms = next(t for t, seq in acks if seq >= frame[0])
         assert acked_ms >= frame[1], f"seq {frame[0]} acknowledged before it was sent"
