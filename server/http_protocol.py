@@ -17,6 +17,10 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 #: Longest a client may take to send a request's headers [s] (ours: a browser on the lab
 #: network sends them in milliseconds; a slow link in well under a second).
 HEADER_TIMEOUT_S = 10.0
+#: How long the server keeps an idle keep-alive connection open [s] (uvicorn's default, set
+#: explicitly because the project's own clients must drop idle connections sooner:
+#: :data:`server.bench.clients.CLIENT_KEEPALIVE_S`).
+KEEP_ALIVE_S = 5
 
 
 class H11WithHeaderTimeout(H11Protocol):

@@ -21,7 +21,7 @@ import uvicorn
 from server.app import create_app
 from server.config import Settings
 from server.context import ServerContext, build_context
-from server.http_protocol import H11WithHeaderTimeout
+from server.http_protocol import KEEP_ALIVE_S, H11WithHeaderTimeout
 from server.station_lock import StationBusy
 from server.viewer.origin import with_view_origin
 
@@ -167,7 +167,7 @@ def serve(
         log_level="warning",
         ws_max_size=65_536,
         h11_max_incomplete_event_size=16_384,
-        timeout_keep_alive=5,
+        timeout_keep_alive=KEEP_ALIVE_S,
         timeout_graceful_shutdown=GRACEFUL_HTTP_S,
     )
     server = _Server(config)

@@ -21,6 +21,8 @@ from typing import Any
 
 import httpx
 
+from server.bench.clients import client_limits
+
 #: Debian's Chromium (the browser tests use the same binary and flags).
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = (
@@ -153,7 +155,9 @@ def bench_console_input(windows: int = 5, window_s: float = 4.0) -> tuple[float,
             headers = {"Authorization": f"Bearer {admin}"}
             with (
                 serve_in_thread(app) as base_url,
-                httpx.Client(base_url=base_url, headers=headers, timeout=60.0) as api,
+                httpx.Client(
+                    limits=client_limits(), base_url=base_url, headers=headers, timeout=60.0
+                ) as api,
                 sync_playwright() as pw,
             ):
                 run = _new_run(api)

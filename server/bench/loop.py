@@ -53,6 +53,7 @@ def serve_in_thread(
     """
     import uvicorn
 
+    from server.http_protocol import KEEP_ALIVE_S
     from server.main import bind_listener
 
     sockets = [bind_listener(host, 0)]
@@ -63,7 +64,13 @@ def serve_in_thread(
 
         sockets.append(bind_listener(host, 0))
         served = with_view_origin(app, sockets[1].getsockname()[1])
-    config = uvicorn.Config(served, log_level="warning", lifespan="on", ws_max_size=65536)
+    config = uvicorn.Config(
+        served,
+        log_level="warning",
+        lifespan="on",
+        ws_max_size=65536,
+        timeout_keep_alive=KEEP_ALIVE_S,
+    )
     server = uvicorn.Server(config)
     thread = threading.Thread(
         target=server.run, kwargs={"sockets": sockets}, name="uvicorn", daemon=True
@@ -130,8 +137,13 @@ async def _poller(base_url: str, path: str, token: str, stop: asyncio.Event,
                   counts: dict[str, int]) -> None:  # fmt: skip
     import httpx
 
+    from server.bench.clients import client_limits
+
     async with httpx.AsyncClient(
-        base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=5.0
+        limits=client_limits(),
+        base_url=base_url,
+        headers={"Authorization": f"Bearer {token}"},
+        timeout=5.0,
     ) as client:
         counts["connected"] = 1
         next_s = time.monotonic()
@@ -276,6 +288,7 @@ def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
     import httpx
 
     from server.app import create_app
+    from server.bench.clients import client_limits
     from server.config import Settings
     from server.context import build_context
 
@@ -289,7 +302,10 @@ def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
             with (
                 serve_in_thread(app) as base_url,
                 httpx.Client(
-                    base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30.0
+                    limits=client_limits(),
+                    base_url=base_url,
+                    headers={"Authorization": f"Bearer {token}"},
+                    timeout=30.0,
                 ) as api,
             ):
                 study = api.post("/api/studies", json={"name": "bench"}).raise_for_status()

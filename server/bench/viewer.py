@@ -188,7 +188,9 @@ async def _proxied_viewer(base_url: str, token: str, stop: Any, counts: dict[str
     import httpx
     from websockets.asyncio.client import connect
 
-    async with httpx.AsyncClient(base_url=base_url, timeout=30.0) as http:
+    from server.bench.clients import client_limits
+
+    async with httpx.AsyncClient(limits=client_limits(), base_url=base_url, timeout=30.0) as http:
         resp = await http.post("/viewer/session", headers={"Authorization": f"Bearer {token}"})
         resp.raise_for_status()
         cookie = "; ".join(f"{k}={v}" for k, v in resp.cookies.items())
@@ -272,6 +274,7 @@ def bench_loop_viewer(seconds: float = 10.0, rounds: int = 3) -> dict[str, Any]:
     import httpx
 
     from server.app import create_app
+    from server.bench.clients import client_limits
     from server.bench.loop import _measure, serve_in_thread
     from server.config import Settings
     from server.context import build_context
@@ -292,7 +295,10 @@ def bench_loop_viewer(seconds: float = 10.0, rounds: int = 3) -> dict[str, Any]:
             with (
                 serve_in_thread(app) as base_url,
                 httpx.Client(
-                    base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30.0
+                    limits=client_limits(),
+                    base_url=base_url,
+                    headers={"Authorization": f"Bearer {token}"},
+                    timeout=30.0,
                 ) as api,  # fmt: skip
             ):
                 study = api.post("/api/studies", json={"name": "bench"}).raise_for_status()

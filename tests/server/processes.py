@@ -20,6 +20,7 @@ from urllib.parse import quote
 
 import httpx
 
+from server.bench.clients import client_limits
 from tests.server.test_crash_safety import (
     ADMIN_TOKEN,
     AUTH,
@@ -77,7 +78,7 @@ def serve(
             stderr=subprocess.STDOUT,
         )
     base_url = f"http://127.0.0.1:{port}"
-    api = httpx.Client(base_url=base_url, headers=AUTH, timeout=30.0)
+    api = httpx.Client(limits=client_limits(), base_url=base_url, headers=AUTH, timeout=30.0)
     deadline_s = time.monotonic() + 60.0
     while True:
         if process.poll() is not None:

@@ -26,6 +26,7 @@ import httpx
 import pytest
 
 from riso_control.input_mapping import BUTTON_LB, N_BUTTONS
+from server.bench.clients import client_limits
 
 pytestmark = [pytest.mark.franky_sim, pytest.mark.serial_emulator, pytest.mark.timeout(180)]
 
@@ -197,7 +198,7 @@ def test_the_hardware_backend_runs_the_console_against_franky_sim(
     from websockets.sync.client import connect
 
     base, emulator, data_dir = served
-    with httpx.Client(base_url=base, headers=AUTH, timeout=60.0) as api:
+    with httpx.Client(limits=client_limits(), base_url=base, headers=AUTH, timeout=60.0) as api:
         study = api.post("/api/studies", json={"name": "rig"}).json()
         api.post(f"/api/studies/{study['id']}/participants", json={"code": "P01"})
         p2 = api.post(f"/api/studies/{study['id']}/participants", json={"code": "P02"}).json()

@@ -13,10 +13,12 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import pytest
 
+from server.bench.clients import CLIENT_KEEPALIVE_S, client_limits
 from server.config import SQLITE_FILE_NAME
-from server.http_protocol import HEADER_TIMEOUT_S
+from server.http_protocol import HEADER_TIMEOUT_S, KEEP_ALIVE_S
 from tests.server.processes import AUTH, Served, serve
 
 pytestmark = pytest.mark.timeout(300)
@@ -135,7 +137,26 @@ def test_an_idle_connection_is_closed(served: Served) -> None:
         idle_s = time.monotonic() - last_data_s
     assert response.startswith(b"HTTP/1.1 200") and response.endswith(b'{"status":"ok"}')
     print(f"idle keep-alive connection closed after {idle_s:.1f} s")
-    assert idle_s < 15.0
+    assert KEEP_ALIVE_S - 0.5 < idle_s < KEEP_ALIVE_S + 10.0
+
+
+def _client_port(response: httpx.Response) -> int:
+    return int(response.extensions["network_stream"].get_extra_info("client_addr")[1])
+
+
+def test_the_projects_clients_drop_an_idle_connection_before_the_server_does(
+    served: Served,
+) -> None:
+    # A request on a connection the server is closing is lost ("Server disconnected without
+    # sending a response"), so the project's clients must never hold one that long.
+    assert CLIENT_KEEPALIVE_S <= KEEP_ALIVE_S / 2
+    with httpx.Client(base_url=served.base_url, limits=client_limits(), timeout=30.0) as api:
+        first = _client_port(api.get("/api/health").raise_for_status())
+        reused = _client_port(api.get("/api/health").raise_for_status())
+        time.sleep(CLIENT_KEEPALIVE_S + 0.5)
+        after_idle = _client_port(api.get("/api/health").raise_for_status())
+    assert reused == first, "a busy connection is reused"
+    assert after_idle != first, "an idle connection is dropped by the client, not reused"
 
 
 def test_a_client_that_sends_its_headers_slowly_is_closed(served: Served) -> None:

@@ -24,6 +24,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from server.app import create_app
+from server.bench.clients import client_limits
 from server.bench.loop import gamepad_frame, serve_in_thread
 from server.context import ServerContext
 from tests.server.api_fixtures import AUTH, server_context
@@ -120,7 +121,7 @@ def serve(data_dir: Path) -> Iterator[Served]:
     with server_context("sqlite", data_dir) as ctx:
         app = create_app(ctx.settings, context=ctx)
         with serve_in_thread(app) as base_url, httpx.Client(
-            base_url=base_url, headers=AUTH, timeout=30.0
+            limits=client_limits(), base_url=base_url, headers=AUTH, timeout=30.0
         ) as api:  # fmt: skip
             study = api.post("/api/studies", json={"name": "ws"}).json()
             api.post(f"/api/studies/{study['id']}/participants", json={"code": "P01"})

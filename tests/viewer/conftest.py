@@ -11,6 +11,8 @@ from typing import Any
 
 import httpx
 
+from server.bench.clients import client_limits
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -52,7 +54,9 @@ def server_with_view(data_dir: Path, admin_token: str, study_name: str) -> Itera
         headers = {"Authorization": f"Bearer {admin_token}"}
         with (
             serve_in_thread(app, view_origin=True) as base_url,
-            httpx.Client(base_url=base_url, headers=headers, timeout=60.0) as api,
+            httpx.Client(
+                limits=client_limits(), base_url=base_url, headers=headers, timeout=60.0
+            ) as api,
         ):
             study = api.post("/api/studies", json={"name": study_name, "protocol": "riso-2023"})
             study_id = study.raise_for_status().json()["id"]

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from server.app import create_app
+from server.bench.clients import client_limits
 from server.bench.loop import serve_in_thread
 from server.config import Settings
 from server.context import ServerContext, build_context
@@ -83,7 +84,10 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
         start_viewer(ctx, settings)
         app = create_app(settings, context=ctx)
         with serve_in_thread(app, view_origin=True) as base_url, httpx.Client(
-            base_url=base_url, headers={"Authorization": f"Bearer {ADMIN}"}, timeout=120.0
+            limits=client_limits(),
+            base_url=base_url,
+            headers={"Authorization": f"Bearer {ADMIN}"},
+            timeout=120.0,
         ) as api:  # fmt: skip
             study = api.post("/api/studies", json={"name": "viewer", "protocol": "riso-2023"})
             study.raise_for_status()

@@ -20,9 +20,11 @@ import pytest
 import uvicorn
 
 from server.app import create_app
+from server.bench.clients import client_limits
 from server.bench.console import CHROMIUM_ARGS as BENCH_CHROMIUM_ARGS
 from server.config import Settings
 from server.context import build_context
+from server.http_protocol import KEEP_ALIVE_S
 from tests.conftest import launch_chromium
 
 #: The flags `riso bench --only console` launches the same browser with.
@@ -91,7 +93,14 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
     ctx = build_context(settings)
     app = create_app(settings, context=ctx)
     port = _free_port()
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets")
+    config = uvicorn.Config(
+        app,
+        host="127.0.0.1",
+        port=port,
+        log_level="warning",
+        ws="websockets",
+        timeout_keep_alive=KEEP_ALIVE_S,
+    )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn-web-tests", daemon=True)
     thread.start()
@@ -102,7 +111,10 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
             raise RuntimeError("the test server did not start within 20 s")
         time.sleep(0.05)
     api = httpx.Client(
-        base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=120.0
+        limits=client_limits(),
+        base_url=base_url,
+        headers={"Authorization": f"Bearer {ADMIN_TOKEN}"},
+        timeout=120.0,
     )
     try:
         yield LiveServer(base_url, ADMIN_TOKEN, api, ctx)
