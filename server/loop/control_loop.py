@@ -539,9 +539,8 @@ class ControlLoop:
         latest = self._input
         presses = self._take_presses(latest)
         sample = self._fresh_input(now, latest) if latest is not None else None
-        if sample is not None and (sample.console_id, sample.seq) != (
-            self._applied_console_id,
-            self._applied_seq,
+        if sample is not None and (
+            sample.seq != self._applied_seq or sample.console_id != self._applied_console_id
         ):
             self._applied_seq = sample.seq
             self._applied_console_id = sample.console_id
