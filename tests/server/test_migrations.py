@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import sqlalchemy as sa
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy.orm import Session
 
-from server.db.engine import alembic_config, upgrade_to_head
+from server.db.engine import alembic_config, make_engine, upgrade_to_head
 from server.db.export import export_rows
 from server.db.models import Base, Sample
 from server.db.sample_writer import SAMPLE_COLUMNS
@@ -110,10 +112,14 @@ def test_upgrade_is_idempotent_and_downgrade_to_base_empties_the_database(
     assert _differences(empty_engine) == []
 
 
-def test_sqlite_engine_uses_wal_and_enforces_foreign_keys(empty_engine: sa.Engine) -> None:
-    if empty_engine.dialect.name != "sqlite":
-        return
-    with empty_engine.connect() as connection:
-        assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
-        assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
-        assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+def test_sqlite_engine_uses_wal_and_enforces_foreign_keys(tmp_path: Path) -> None:
+    # SQLite only: its own engine, not the fixture run on both databases (a PostgreSQL run
+    # would pass having checked nothing).
+    engine = make_engine(f"sqlite:///{tmp_path / 'pragmas.sqlite3'}")
+    try:
+        with engine.connect() as connection:
+            assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+            assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+    finally:
+        engine.dispose()

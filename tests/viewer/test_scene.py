@@ -110,6 +110,7 @@ def test_pads_sit_on_the_soft_grasp_frames() -> None:
     scene = build_scene(_state(), _views(), CATALOG)
     tcp = kinematics.tcp_pose(kinematics.Q_HOME_RAD)
     frames = kinematics.grasp_frame_positions(tcp, 0.05)
+    assert len(scene.pads) == len(frames) - 1 == 2  # one per soft frame, none missing
     for k, pad in enumerate(scene.pads, start=1):
         face = pad.centre_m + 0.5 * pad.size_m[2] * tcp[:3, 2]
         np.testing.assert_allclose(face, frames[k], atol=1e-9)
