@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import secrets
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -48,6 +49,38 @@ def layout_from_json(data: list[dict[str, Any]]) -> list[Placement]:
     ]
 
 
+class SimulatedRuns:
+    """The runs this server is simulating now (``POST /runs/{id}/simulate`` in progress).
+
+    A simulated run is ``running`` in the database while its operator works through it, as a
+    live run is; the set tells the two apart. Finishing or aborting one then would end it
+    while the simulation kept recording into it and ended it again as finished, and a second
+    simulation of the same run would interleave two runs' samples and trials. Only this server
+    can act on the run (the station's lock, ``_own_station``), so a set in this process is the
+    whole truth.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._runs: set[int] = set()
+
+    def begin(self, run_id: int) -> bool:
+        """Claim the run for a simulation; False when one is in progress already."""
+        with self._lock:
+            if run_id in self._runs:
+                return False
+            self._runs.add(run_id)
+            return True
+
+    def end(self, run_id: int) -> None:
+        with self._lock:
+            self._runs.discard(run_id)
+
+    def __contains__(self, run_id: object) -> bool:
+        with self._lock:
+            return run_id in self._runs
+
+
 @dataclass
 class ServerContext:
     settings: Settings
@@ -70,6 +103,8 @@ class ServerContext:
     station_lock: StationLock | None = None
     #: The operator sockets open now, by token (a re-issued console link closes the old ones).
     links: OpenLinks = field(default_factory=OpenLinks)
+    #: The runs being simulated now (``POST /runs/{id}/simulate``).
+    simulating: SimulatedRuns = field(default_factory=SimulatedRuns)
     #: The table and bin of this station: the simulator's world and the rig's bin check are
     #: built with it, and the console draws it (the operator socket's ``scene`` message).
     scene: SceneGeometry = field(default_factory=SceneGeometry)

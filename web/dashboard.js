@@ -296,9 +296,11 @@ function renderRun() {
   $("run-restart").disabled = ui.busy;
   const ready = run.status === "ready";
   const running = run.status === "running";
+  // A simulated run ends by itself; the server refuses to finish or abort it meanwhile (409).
+  const live = running && !run.simulated;
   $("run-start").disabled = ui.busy || !(ready || run.status === "interrupted");
-  $("run-finish").disabled = ui.busy || !running;
-  $("run-abort").disabled = ui.busy || !running;
+  $("run-finish").disabled = ui.busy || !live;
+  $("run-abort").disabled = ui.busy || !live;
   $("run-simulate").disabled = ui.busy || !ready;
 
   const current = run.trials.find((t) => t.ended_t_s == null);
@@ -308,7 +310,10 @@ function renderRun() {
   $("live-object").textContent = !current ? "—" : current.object
     ? (current.grasp ? `${current.object} (${current.grasp})` : current.object) : "not yet lifted";
   $("live-run-time").textContent = clock(elapsed);
-  $("live-trial-time").textContent = current && elapsed != null ? clock(elapsed - current.started_t_s) : "—";
+  // A simulated run's trials are timed on the simulator's clock, not the wall clock since the
+  // run started: the difference would mean nothing (it went negative).
+  $("live-trial-time").textContent = current && elapsed != null && !run.simulated
+    ? clock(elapsed - current.started_t_s) : "—";
   renderTrials(run.trials);
 }
 

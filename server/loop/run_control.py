@@ -248,6 +248,11 @@ def finish_run(
     ctx: ServerContext, session: Session, run: models.Run, *, abort: bool = False
 ) -> None:
     _own_station(ctx, run, "finish")
+    if run.id in ctx.simulating:
+        raise crud.Conflict(
+            f"run {run.id} is being simulated; it ends by itself when the simulated participant "
+            "is done (usually within 30 s)"
+        )
     if run.status != "running":
         raise crud.Conflict(f"run {run.id} is {run.status}, not running")
     if ctx.loop.active_run_id == run.id:
@@ -302,6 +307,19 @@ def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
     _own_station(ctx, run, "simulate")
     if ctx.settings.backend != "sim":
         raise crud.Conflict("simulated runs need the sim backend")
+    if not ctx.simulating.begin(run.id):
+        raise crud.Conflict(f"run {run.id} is being simulated already")
+    try:
+        _simulate(ctx, session, run)
+    finally:
+        ctx.simulating.end(run.id)
+
+
+def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
+    # The claim is taken before the status is read, in a transaction begun after it: of two
+    # requests for one ready run, the second is refused rather than both seeing it ready.
+    session.commit()
+    session.refresh(run)
     if run.status != "ready":
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can be simulated")
     study = run.participant.study

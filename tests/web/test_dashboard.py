@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import re
+import threading
+import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -139,3 +143,44 @@ def test_the_dashboard_says_when_the_3d_view_is_not_running(
     # The dashboard is origin-keyed, so a view it frames renders in another process.
     response = page.request.get(f"{live_server.base_url}/dashboard")
     assert response.headers["origin-agent-cluster"] == "?1"
+
+
+def test_a_run_simulating_in_another_tab_cannot_be_ended_from_the_dashboard(
+    page: Any, live_server: LiveServer
+) -> None:
+    # Another tab (here: a REST client) simulates the run; this dashboard opens it meanwhile,
+    # as after a reload. The server refuses to end it (409), so the page must not offer it.
+    name = f"Simulating study {uuid.uuid4().hex[:8]}"
+    run = live_server.new_run(name=name)
+    outcome: dict[str, Any] = {}
+    worker = threading.Thread(
+        target=lambda: outcome.update(r=live_server.api.post(f"/api/runs/{run['id']}/simulate"))
+    )
+    worker.start()
+    try:
+        deadline = time.monotonic() + 60.0
+        while live_server.api.get(f"/api/runs/{run['id']}").json()["status"] != "running":
+            assert worker.is_alive() and time.monotonic() < deadline, outcome
+            time.sleep(0.05)
+        page.goto(f"{live_server.base_url}/dashboard")
+        page.get_by_label("Admin token").fill(live_server.admin_token)
+        page.get_by_role("button", name="Sign in").click()
+        page.locator("#study-list button").filter(has_text=name).click()
+        page.locator("#study-title").filter(has_text=name).wait_for()
+        chip = page.locator("#roster button.chip").filter(has_text=re.compile(rf"^#{run['id']} "))
+        chip.click()
+        page.locator("#run-status").filter(has_text="running").wait_for()
+        # Read while the simulation still runs (a whole run takes many seconds).
+        state = page.evaluate(
+            """() => ({finish: document.getElementById('run-finish').disabled,
+                      abort: document.getElementById('run-abort').disabled,
+                      trialTime: document.getElementById('live-trial-time').textContent})"""
+        )
+        assert worker.is_alive()
+        assert state["finish"] and state["abort"], state
+        # The trials run on the simulator's clock: no wall-clock difference is shown for them.
+        assert state["trialTime"] == "—", state
+    finally:
+        worker.join(timeout=180.0)
+    assert outcome["r"].status_code == 200, outcome["r"].text
+    page.locator("#run-status").filter(has_text="finished").wait_for(timeout=30_000)
