@@ -139,14 +139,38 @@ def _hw_check(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+#: ``riso serve --help``'s list of its settings from the environment (``server.config.Settings``;
+#: a test holds every name here to a field of it).
+SERVE_ENVIRONMENT = """\
+settings from the environment (every field of server.config.Settings, as RISO_<FIELD>):
+  RISO_DATABASE_URL  SQLAlchemy URL of the study database, e.g.
+                     postgresql+psycopg://user@host/db (default: the SQLite file
+                     riso.sqlite3 in RISO_DATA_DIR)
+  RISO_DATA_DIR      the SQLite file, the admin token, the station's lock (default ./data)
+  RISO_ADMIN_TOKEN   the dashboard's token (default: generated once, kept in
+                     RISO_DATA_DIR/admin_token)
+  RISO_STATION       this station's name (default <backend>-<host name>); one per rig
+  RISO_SPOOL_DIR     where samples wait while the database cannot take them
+                     (default RISO_DATA_DIR/spool; best on another filesystem)
+  RISO_PORT, RISO_VIEW_PORT, RISO_HOST, RISO_BACKEND, RISO_RIG  as the options above
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="riso", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    serve = sub.add_parser("serve", help="run the whole system (sim backend, SQLite by default)")
+    serve = sub.add_parser(
+        "serve",
+        help="run the whole system (sim backend, SQLite by default)",
+        epilog=SERVE_ENVIRONMENT,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     serve.add_argument("--host", default=None, help="listen address (default 127.0.0.1)")
-    serve.add_argument("--port", type=int, default=None)
+    serve.add_argument(
+        "--port", type=int, default=None, help="the dashboard, console and API (default 8000)"
+    )
     serve.add_argument(
         "--view-port",
         type=int,

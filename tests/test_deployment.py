@@ -177,6 +177,19 @@ def test_every_riso_variable_in_compose_is_a_setting(server: dict[str, Any]) -> 
     assert set(RISO_NAME.findall(text)) >= SETTINGS_ENV_NAMES
 
 
+def test_riso_serve_help_names_only_settings_and_the_main_ones(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from server.cli import SERVE_ENVIRONMENT
+
+    named = set(RISO_NAME.findall(SERVE_ENVIRONMENT))
+    assert named <= SETTINGS_ENV_NAMES, f"the server reads no {sorted(named - SETTINGS_ENV_NAMES)}"
+    assert {"RISO_DATABASE_URL", "RISO_DATA_DIR", "RISO_ADMIN_TOKEN", "RISO_STATION"} <= named
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--help"])
+    assert SERVE_ENVIRONMENT in capsys.readouterr().out
+
+
 def test_admin_token_is_required_from_the_shell(server: dict[str, Any]) -> None:
     value = environment(server)["RISO_ADMIN_TOKEN"]
     match = INTERPOLATION.fullmatch(value)
