@@ -276,8 +276,12 @@ function renderRun() {
   status.textContent = run.status;
   status.className = `pill ${run.status === "finished" ? "ok" : run.status === "running" ? "warn" : run.status === "ready" ? "warn" : "bad"}`;
   $("run-participant").textContent = run.participant;
-  $("run-condition").textContent = run.condition + (run.station ? ` · station ${run.station}` : "") +
-    (run.data_complete === false ? ` · INCOMPLETE: ticks ${run.gaps.filter((g) => g.kind === "lost").map((g) => `${g.first_tick}–${g.last_tick}`).join(", ")} missing` : "");
+  // Only the condition is capitalised: the station's name is shown exactly as RISO_STATION set it.
+  const condition = document.createElement("span");
+  condition.className = "cond";
+  condition.textContent = run.condition;
+  $("run-condition").replaceChildren(condition, (run.station ? ` · station ${run.station}` : "") +
+    (run.data_complete === false ? ` · INCOMPLETE: ticks ${run.gaps.filter((g) => g.kind === "lost").map((g) => `${g.first_tick}–${g.last_tick}`).join(", ")} missing` : ""));
   const token = operatorToken(run.id);
   const open = run.status === "ready" || run.status === "running";
   $("run-token").textContent = token ?? (open ? "not in this browser: press “New console link”" : "— (run closed)");
@@ -398,26 +402,37 @@ async function refreshRun() {
   renderRun();
 }
 
+function showNotLoaded() {
+  for (const id of ["live-force", "live-pressure", "live-mode"]) $(id).textContent = "—";
+  $("live-robot").textContent = "not loaded";
+}
+
 async function refreshState() {
   if (!ui.run) return;
+  // Only a live running run is on the robot: asking for any other's state would be refused
+  // (409) twice a second, each refusal an error in the browser's console.
+  const onRobot = ui.run.status === "running" && !ui.run.simulated;
   try {
+    if (!onRobot) {
+      showNotLoaded();
+      return;
+    }
     const s = await api("GET", `/api/runs/${ui.run.id}/state`);
     $("live-force").textContent = `${s.force_n.toFixed(1)} N`;
     $("live-pressure").textContent = `${s.pressure_psi.toFixed(1)} / ${s.pressure_setpoint_psi.toFixed(1)} psi`;
     $("live-mode").textContent = `${cap(s.mode)} · α ${s.alpha.toFixed(2)}`;
     $("live-robot").textContent = s.estop ? "E-STOP" : s.input_fresh ? "driven" : "holding";
   } catch (err) {
-    // 409: the run is not the one loaded on the robot (not started yet, or simulated).
+    // 409: the run is not the one loaded on the robot (it just ended, or another run is).
     if (err instanceof ApiError && err.status === 409) {
-      for (const id of ["live-force", "live-pressure", "live-mode"]) $(id).textContent = "—";
-      $("live-robot").textContent = "not loaded";
+      showNotLoaded();
     } else {
       throw err;
     }
+  } finally {
+    // The run clock ticks between run polls.
+    $("live-run-time").textContent = clock(runElapsed(ui.run));
   }
-  // The run clock ticks between run polls.
-  const elapsed = runElapsed(ui.run);
-  $("live-run-time").textContent = clock(elapsed);
 }
 
 function startPolling() {

@@ -84,13 +84,18 @@ def study_public(session: Session, study: models.Study) -> schemas.StudyPublic:
 def create_participant(
     session: Session, *, study: models.Study, code: str, protocol: Protocol
 ) -> models.Participant:
-    exists = session.scalar(
-        sa.select(models.Participant.id).where(
-            models.Participant.study_id == study.id, models.Participant.code == code
+    # Codes that differ only in case are one participant typed twice (p01 for P01), not two
+    # people: refused as the same code. Codes are ASCII (the schema's pattern), so lower() is
+    # the same on SQLite and PostgreSQL.
+    existing = session.scalar(
+        sa.select(models.Participant.code).where(
+            models.Participant.study_id == study.id,
+            sa.func.lower(models.Participant.code) == code.lower(),
         )
     )
-    if exists is not None:
-        raise Conflict(f"participant code {code!r} is already in this study")
+    if existing is not None:
+        same = "" if existing == code else f" as {existing!r}"
+        raise Conflict(f"participant code {code!r} is already in this study{same}")
     position = int(
         session.scalar(sa.select(sa.func.count()).where(models.Participant.study_id == study.id))
         or 0

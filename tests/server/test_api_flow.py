@@ -170,6 +170,19 @@ def test_a_run_that_breaks_the_order_is_refused(flow: Flow) -> None:
     assert again.status_code == 409
 
 
+def test_a_participant_code_that_differs_only_in_case_is_refused(flow: Flow) -> None:
+    study_id = flow.study["id"]
+    url = f"/api/studies/{study_id}/participants"
+    before = flow.client.get(url, headers=AUTH).json()
+    for code in ("P01", "p01"):
+        resp = flow.client.post(url, json={"code": code}, headers=AUTH)
+        assert resp.status_code == 409, (code, resp.text)
+        assert "already in this study" in resp.json()["detail"]
+    assert "as 'P01'" in resp.json()["detail"]  # the typed code named beside the stored one
+    # Refused, nothing was added.
+    assert flow.client.get(url, headers=AUTH).json() == before
+
+
 def test_a_new_run_is_ready_with_an_operator_token(flow: Flow) -> None:
     created = flow.created[0]
     assert created["status"] == "ready"

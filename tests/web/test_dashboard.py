@@ -162,6 +162,15 @@ def test_a_run_simulating_in_another_tab_cannot_be_ended_from_the_dashboard(
         while live_server.api.get(f"/api/runs/{run['id']}").json()["status"] != "running":
             assert worker.is_alive() and time.monotonic() < deadline, outcome
             time.sleep(0.05)
+        state_requests: list[str] = []
+        page.on(
+            "request",
+            lambda r: (
+                state_requests.append(r.url)
+                if r.url.endswith(f"/api/runs/{run['id']}/state")
+                else None
+            ),
+        )
         page.goto(f"{live_server.base_url}/dashboard")
         page.get_by_label("Admin token").fill(live_server.admin_token)
         page.get_by_role("button", name="Sign in").click()
@@ -170,6 +179,9 @@ def test_a_run_simulating_in_another_tab_cannot_be_ended_from_the_dashboard(
         chip = page.locator("#roster button.chip").filter(has_text=re.compile(rf"^#{run['id']} "))
         chip.click()
         page.locator("#run-status").filter(has_text="running").wait_for()
+        page.locator("#live-robot").filter(has_text="not loaded").wait_for()
+        # The station's name as it was set, not re-cased by the condition's style.
+        assert f"station {run['station']}" in page.locator("#run-condition").inner_text()
         # Read while the simulation still runs (a whole run takes many seconds).
         state = page.evaluate(
             """() => ({finish: document.getElementById('run-finish').disabled,
@@ -180,6 +192,8 @@ def test_a_run_simulating_in_another_tab_cannot_be_ended_from_the_dashboard(
         assert state["finish"] and state["abort"], state
         # The trials run on the simulator's clock: no wall-clock difference is shown for them.
         assert state["trialTime"] == "—", state
+        # Not on the robot: its live state is not asked for (each ask would be refused, 409).
+        assert state_requests == []
     finally:
         worker.join(timeout=180.0)
     assert outcome["r"].status_code == 200, outcome["r"].text
