@@ -304,7 +304,6 @@ def _restarted_as(session: Session, run_id: int) -> int | None:
 
 def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
     """A simulated operator performs the whole run, recorded like a real one."""
-    _own_station(ctx, run, "simulate")
     if ctx.settings.backend != "sim":
         raise crud.Conflict("simulated runs need the sim backend")
     if not ctx.simulating.begin(run.id):
@@ -316,10 +315,12 @@ def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
 
 
 def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
-    # The claim is taken before the status is read, in a transaction begun after it: of two
-    # requests for one ready run, the second is refused rather than both seeing it ready.
-    session.commit()
+    # The run is read again after the claim, in a transaction begun after it (this request has
+    # written nothing yet): of two requests for one ready run, the second is refused rather
+    # than both seeing it ready.
+    session.rollback()
     session.refresh(run)
+    _own_station(ctx, run, "simulate")
     if run.status != "ready":
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can be simulated")
     study = run.participant.study
