@@ -268,6 +268,12 @@ function runElapsed(run) {
   return (end - start) / 1000;
 }
 
+// Only a live running run is on the robot: a simulated one runs on its own simulator and ends
+// by itself.
+function onRobot(run) {
+  return run.status === "running" && !run.simulated;
+}
+
 function renderRun() {
   const run = ui.run;
   if (!run) return;
@@ -299,12 +305,10 @@ function renderRun() {
   $("run-restart").classList.toggle("hidden", !(run.status === "interrupted" || run.status === "aborted"));
   $("run-restart").disabled = ui.busy;
   const ready = run.status === "ready";
-  const running = run.status === "running";
-  // A simulated run ends by itself; the server refuses to finish or abort it meanwhile (409).
-  const live = running && !run.simulated;
+  // The server refuses to finish or abort a run while it is simulated (409).
   $("run-start").disabled = ui.busy || !(ready || run.status === "interrupted");
-  $("run-finish").disabled = ui.busy || !live;
-  $("run-abort").disabled = ui.busy || !live;
+  $("run-finish").disabled = ui.busy || !onRobot(run);
+  $("run-abort").disabled = ui.busy || !onRobot(run);
   $("run-simulate").disabled = ui.busy || !ready;
 
   const current = run.trials.find((t) => t.ended_t_s == null);
@@ -409,11 +413,10 @@ function showNotLoaded() {
 
 async function refreshState() {
   if (!ui.run) return;
-  // Only a live running run is on the robot: asking for any other's state would be refused
-  // (409) twice a second, each refusal an error in the browser's console.
-  const onRobot = ui.run.status === "running" && !ui.run.simulated;
   try {
-    if (!onRobot) {
+    // Asking for the state of a run not on the robot would be refused (409) twice a second,
+    // each refusal an error in the browser's console.
+    if (!onRobot(ui.run)) {
       showNotLoaded();
       return;
     }

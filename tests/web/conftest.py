@@ -7,6 +7,7 @@ Chromium is Debian's own binary: nothing is downloaded at test time.
 
 from __future__ import annotations
 
+import re
 import socket
 import threading
 import time
@@ -74,6 +75,21 @@ class LiveServer:
     def finish(self, run_id: int) -> None:
         """Finish a running run."""
         self.api.post(f"/api/runs/{run_id}/finish").raise_for_status()
+
+
+def open_run(page: Any, live_server: LiveServer, study_name: str, run_id: int) -> None:
+    """Sign in to the dashboard and open one run of one study from the roster.
+
+    Every test of the session shares one server: the study is picked by its own name, and the
+    run's chip by its exact id, so that "#1" cannot match "#12".
+    """
+    page.goto(f"{live_server.base_url}/dashboard")
+    page.get_by_label("Admin token").fill(live_server.admin_token)
+    page.get_by_role("button", name="Sign in").click()
+    page.locator("#study-list button").filter(has_text=study_name).click()
+    page.locator("#study-title").filter(has_text=study_name).wait_for()
+    chip = page.locator("#roster button.chip").filter(has_text=re.compile(rf"^#{run_id} "))
+    chip.click()
 
 
 def _free_port() -> int:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import threading
 import time
 import uuid
@@ -11,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import LiveServer
+from tests.web.conftest import LiveServer, open_run
 
 pytestmark = pytest.mark.browser
 
@@ -171,13 +170,7 @@ def test_a_run_simulating_in_another_tab_cannot_be_ended_from_the_dashboard(
                 else None
             ),
         )
-        page.goto(f"{live_server.base_url}/dashboard")
-        page.get_by_label("Admin token").fill(live_server.admin_token)
-        page.get_by_role("button", name="Sign in").click()
-        page.locator("#study-list button").filter(has_text=name).click()
-        page.locator("#study-title").filter(has_text=name).wait_for()
-        chip = page.locator("#roster button.chip").filter(has_text=re.compile(rf"^#{run['id']} "))
-        chip.click()
+        open_run(page, live_server, name, run["id"])
         page.locator("#run-status").filter(has_text="running").wait_for()
         page.locator("#live-robot").filter(has_text="not loaded").wait_for()
         # The station's name as it was set, not re-cased by the condition's style.

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import LiveServer
+from tests.web.conftest import LiveServer, open_run
 
 pytestmark = pytest.mark.browser
 
@@ -40,18 +40,10 @@ LABEL_CHECK = """() => {
 
 
 def _open_run_sheet(page: Any, live_server: LiveServer) -> None:
-    # Every test of the session shares one server: a name of its own, so that the click opens
-    # this test's study and not another of the same name, and the chip's exact id, so that
-    # "#1" cannot match "#12".
+    # A study name of its own: every test of the session shares one server.
     name = f"Setup sheet study {uuid.uuid4().hex[:8]}"
     run = live_server.new_run(name=name)
-    page.goto(f"{live_server.base_url}/dashboard")
-    page.get_by_label("Admin token").fill(live_server.admin_token)
-    page.get_by_role("button", name="Sign in").click()
-    page.locator("#study-list button").filter(has_text=name).click()
-    page.locator("#study-title").filter(has_text=name).wait_for()
-    chip = page.locator("#roster button.chip").filter(has_text=re.compile(rf"^#{run['id']} "))
-    chip.click()
+    open_run(page, live_server, name, run["id"])
     page.locator("#run-panel").wait_for()
     page.locator("#sheet svg").wait_for(state="attached")
     # The sheet sits in a collapsed <details> on the run panel: open it to measure its labels.
