@@ -92,6 +92,7 @@ const state = {
   sendTimes: [],          // performance.now() of recent sends, for the real send rate
   latencies: [],          // [receivedAt, ms] of recent input-to-state latencies
   lastAckSeq: -1,
+  role: null,             // "controller" | "viewer", as the server last said; null until told
 };
 
 // ------------------------------------------------------------------------------------------------
@@ -134,6 +135,7 @@ function connect() {
     state.connected = false;
     state.socket = null;
     state.rttMs = null;
+    state.role = null;  // told again by the next connection
     if (state.final) return;
     if (event.code === CLOSE_LINK_REPLACED) {
       // The experimenter issued a newer link for this run: this one will never work again.
@@ -219,6 +221,14 @@ function onMessage(text) {
     noteAck(msg.seq);
   } else if (msg.type === "control") {
     // One console controls a run; another tab of it only watches until it takes over.
+    if (msg.role === "controller" && state.role !== "controller") {
+      // The state's seq was another tab's while this one watched: measure afresh from here.
+      state.sentAt.clear();
+      state.lastAckSeq = -1;
+      state.latencies = [];
+      state.sendingSince = null;
+      state.sendTimes = [];
+    }
     state.role = msg.role;
     if (msg.role === "controller") setConn("ok", "connected");
     else setConn("warn", "viewer · click to take over");
@@ -638,10 +648,13 @@ function inputStats(now) {
 
 function renderInputStats() {
   const now = performance.now();
-  const s = inputStats(now);
+  // A watching tab still sends (the server spends the presses it counts, so that they do not
+  // fire when it takes over), but nothing it sends drives the arm: no rate or latency to show.
+  const watching = state.role === "viewer";
+  const s = watching ? { rateHz: null, p95: null, maxGap: 0, sending: false } : inputStats(now);
   const rate = $("send-rate");
   const lat = $("latency");
-  rate.textContent = s.rateHz == null ? "—" : `${s.rateHz.toFixed(0)}/${SEND_HZ} Hz`;
+  rate.textContent = watching ? "watching" : s.rateHz == null ? "—" : `${s.rateHz.toFixed(0)}/${SEND_HZ} Hz`;
   lat.textContent = s.p95 == null ? "—" : `${s.p95.toFixed(0)} ms`;
   rate.dataset.hz = s.rateHz == null ? "" : String(s.rateHz);
   lat.dataset.ms = s.p95 == null ? "" : String(s.p95);

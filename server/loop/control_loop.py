@@ -188,9 +188,11 @@ class ControlLoop:
         self.station_name = ""
         #: Gamepad frames handed in since start (the browser tests compare it to the send rate).
         self.input_frames = 0
-        # The press totals already consumed, per operator socket: loop thread only.
-        self._press_source: int | None = None
-        self._press_base: tuple[int, ...] = ()
+        # The press totals already consumed or refused, per operator socket (None: an
+        # in-process source). A socket's totals run from its opening, so what it pressed while
+        # it only watched (a viewer tab, a ready run's tab) must be counted as spent, or it
+        # would all fire in the first tick after the socket gains control.
+        self._press_bases: dict[int | None, tuple[int, ...]] = {}
 
     # --- thread lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -293,11 +295,14 @@ class ControlLoop:
         """
         self.input_frames += 1
         active = self._active
-        if active is None or active.run_id != run_id:
+        if (active is None or active.run_id != run_id) or (
+            console_id is not None and self._controllers.get(run_id) != console_id
+        ):
             # Another run's console (a ready run's tab left open) never takes the input slot
-            # of the run on the robot.
-            return False
-        if console_id is not None and self._controllers.get(run_id) != console_id:
+            # of the run on the robot, nor does a socket that does not control its run. Its
+            # presses are spent all the same (see _press_bases).
+            if press_totals is not None:
+                self._spend_presses(console_id, press_totals)
             return False
         self._input = InputSample(snapshot, seq, self.clock(), run_id, console_id, press_totals)
         return True
@@ -320,6 +325,7 @@ class ControlLoop:
         still open) takes control: closing one tab never leaves the other frozen."""
         with self._console_lock:
             console = self._consoles.pop(console_id, None)
+            self._press_bases.pop(console_id, None)
             if console is None:
                 return
             if self._controllers.get(console.run_id) == console_id:
@@ -475,20 +481,30 @@ class ControlLoop:
 
     # --- the tick ------------------------------------------------------------------------------
     def _take_presses(self, sample: InputSample | None) -> tuple[int, ...] | None:
-        """Presses since the last tick that read ``sample``'s source (loop thread only).
+        """Presses since ``sample``'s source last had its totals consumed or refused (loop
+        thread).
 
         Presses are consumed whether or not the tick applies them: a tap while the run is not
         running, or the console hidden, must not fire later when input resumes.
         """
         if sample is None or sample.press_totals is None:
             return None
-        totals = sample.press_totals
-        same_source = sample.console_id == self._press_source and len(self._press_base) == len(
-            totals
-        )
-        base = self._press_base if same_source else (0,) * len(totals)
-        self._press_source, self._press_base = sample.console_id, totals
-        return tuple(max(0, t - b) for t, b in zip(totals, base, strict=True))
+        return self._spend_presses(sample.console_id, sample.press_totals)
+
+    def _spend_presses(self, console_id: int | None, totals: tuple[int, ...]) -> tuple[int, ...]:
+        """The presses in ``totals`` beyond the source's base, which then covers them.
+
+        The loop thread (a consumed sample) and a socket's handler (a refused frame) both spend;
+        the base only ever grows (an element-wise maximum), so their order cannot replay a
+        press, and a count that went down presses nothing.
+        """
+        with self._console_lock:
+            base = self._press_bases.get(console_id)
+            if base is None or len(base) != len(totals):
+                base = (0,) * len(totals)
+            pairs = list(zip(totals, base, strict=True))
+            self._press_bases[console_id] = tuple(max(t, b) for t, b in pairs)
+        return tuple(max(0, t - b) for t, b in pairs)
 
     def _fresh_input(self, now: float, sample: InputSample | None = None) -> InputSample | None:
         sample = self._input if sample is None else sample

@@ -18,6 +18,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from riso_control.input_mapping import BUTTON_LB
 from server.app import create_app
 from server.bench.clients import client_limits
 from server.bench.loop import gamepad_frame, serve_in_thread
@@ -178,3 +179,43 @@ def test_sockets_per_run_are_limited_and_a_foreign_origin_is_refused(lab: Lab) -
         assert _role(own)["role"] == "controller"
     finally:
         own.close()
+
+
+def _frame_with_presses(presses: list[int]) -> str:
+    frame = json.loads(gamepad_frame(next(_seq), NEUTRAL))
+    frame["presses"] = presses
+    return json.dumps(frame)
+
+
+def test_presses_counted_while_watching_never_fire_when_control_passes(lab: Lab) -> None:
+    """A viewer tab's press counts run since its socket opened; the presses made while it only
+    watched were never applied and must not all fire at once when it gains control."""
+    controller = lab.ctx.loop.station.controller
+    first = lab.console(lab.running)
+    second = lab.console(lab.running)
+    try:
+        assert _role(first)["role"] == "controller"
+        assert _role(second)["role"] == "viewer"
+        watched = [0] * 17
+        watched[BUTTON_LB] = 3  # three pad-pressure steps down, tapped on the watching tab
+        second.ws.send(_frame_with_presses(watched))
+        time.sleep(0.1)
+        before_psi = controller.pressure_setpoint_psi
+        second.ws.send(json.dumps({"type": "takeover"}))
+        wait_until(lambda: second.controls[-1]["role"] == "controller", "the second's control")
+        # The same totals again (no new press), then one real press: exactly one step.
+        for _ in range(6):
+            second.ws.send(_frame_with_presses(watched))
+            time.sleep(1 / 60)
+        assert controller.pressure_setpoint_psi == before_psi, "watched presses fired"
+        pressed = list(watched)
+        pressed[BUTTON_LB] += 1
+        for _ in range(6):
+            second.ws.send(_frame_with_presses(pressed))
+            time.sleep(1 / 60)
+        step_psi = lab.ctx.loop.station.mapping.pressure_step_psi
+        wait_until(lambda: controller.pressure_setpoint_psi < before_psi, "the real press to apply")
+        assert controller.pressure_setpoint_psi == pytest.approx(before_psi - step_psi)
+    finally:
+        first.close()
+        second.close()

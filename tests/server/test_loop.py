@@ -283,6 +283,53 @@ def test_presses_while_the_console_is_hidden_never_fire_later(rig: LoopRig) -> N
     assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi)
 
 
+def test_presses_a_viewer_made_while_watching_never_fire_when_it_takes_over(
+    rig: LoopRig,
+) -> None:
+    start_psi = _tick(rig).record.pressure_setpoint_psi
+    neutral = GamepadSnapshot.neutral()
+    rig.loop.open_console(rig.run_id)  # the first socket of the run controls it
+    viewer = rig.loop.open_console(rig.run_id)
+    # Three LB taps on the watching tab: refused, and spent.
+    assert not rig.loop.submit_input(
+        rig.run_id, neutral, 1, viewer, press_totals=_with_presses({BUTTON_LB: 3})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi)
+    rig.loop.takeover(viewer)
+    assert rig.loop.submit_input(
+        rig.run_id, neutral, 2, viewer, press_totals=_with_presses({BUTTON_LB: 3})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi)
+    # Its next tap, now in control, is one step.
+    assert rig.loop.submit_input(
+        rig.run_id, neutral, 3, viewer, press_totals=_with_presses({BUTTON_LB: 4})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi - 2.0)
+
+
+def test_presses_on_a_runs_tab_before_the_run_is_on_the_robot_never_fire_later(
+    rig: LoopRig,
+) -> None:
+    neutral = GamepadSnapshot.neutral()
+    next_run = rig.run_id + 1
+    console = rig.loop.open_console(next_run)
+    # The next participant's tab, open while another run is on the robot: two RB taps.
+    assert not rig.loop.submit_input(
+        next_run, neutral, 1, console, press_totals=_with_presses({BUTTON_RB: 2})
+    )
+    start_psi = _tick(rig).record.pressure_setpoint_psi
+    # Its run goes on the robot (the same station, for the test) and the tab drives it.
+    rig.loop.load(next_run, rig.loop.station, status="running")
+    assert rig.loop.submit_input(
+        next_run, neutral, 2, console, press_totals=_with_presses({BUTTON_RB: 2})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi)
+    assert rig.loop.submit_input(
+        next_run, neutral, 3, console, press_totals=_with_presses({BUTTON_RB: 3})
+    )
+    assert _tick(rig).record.pressure_setpoint_psi == pytest.approx(start_psi + 2.0)
+
+
 def test_overruns_are_summarised_at_most_once_a_minute(
     rig: LoopRig, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -354,3 +354,50 @@ def test_holding_a_trigger_one_second_changes_the_force_by_the_documented_rate(
         f"force {change_n:+.1f} N (the documented rate over the hold: "
         f"{FORCE_RATE_NPS * held_ms / 1000:.1f} N)"
     )
+
+
+def _tap_q(page: Any, times: int) -> None:
+    page.evaluate(
+        """(n) => { for (let i = 0; i < n; i++) {
+        document.dispatchEvent(new KeyboardEvent('keydown', {code: 'KeyQ'}));
+        document.dispatchEvent(new KeyboardEvent('keyup', {code: 'KeyQ'}));
+    } }""",
+        times,
+    )
+
+
+def test_a_watching_tab_says_so_and_its_taps_never_fire_when_it_takes_over(
+    page: Any, live_server: LiveServer, run: dict[str, Any]
+) -> None:
+    page.goto(f"{live_server.base_url}/console?token={run['operator_token']}")
+    page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
+    live_server.api.post(f"/api/runs/{run['id']}/start").raise_for_status()
+    start_psi = wait_state(live_server, run, lambda s: s["run_status"] == "running")[
+        "pressure_setpoint_psi"
+    ]
+    second = page.context.new_page()
+    try:
+        second.goto(f"{live_server.base_url}/console?token={run['operator_token']}")
+        second.wait_for_function("document.getElementById('conn').textContent.includes('viewer')")
+        # It sends nothing that drives the arm, so it shows no send rate of its own.
+        second.wait_for_function("document.getElementById('send-rate').textContent === 'watching'")
+        _tap_q(second, 3)
+        time.sleep(0.3)
+        second.locator("#conn").click()  # take over
+        second.wait_for_function("document.getElementById('conn').textContent === 'connected'")
+        page.wait_for_function("document.getElementById('conn').textContent.includes('viewer')")
+        second.wait_for_function(
+            "/^\\d+\\/60 Hz$/.test(document.getElementById('send-rate').textContent)"
+        )
+        # The three taps made while watching never reach the pads...
+        now_psi = wait_state(live_server, run, lambda s: s["pressure_setpoint_psi"] is not None)[
+            "pressure_setpoint_psi"
+        ]
+        assert now_psi == pytest.approx(start_psi, abs=1e-6)
+        # ...and a tap once in control is one step.
+        _tap_q(second, 1)
+        expected_psi = start_psi - PRESSURE_STEP_PSI
+        after = settled_pressure_psi(live_server, run, expected_psi)
+        assert after == pytest.approx(expected_psi, abs=1e-6), (start_psi, after)
+    finally:
+        second.close()
