@@ -114,8 +114,29 @@ async function signIn(token) {
   ui.studies = await res.json();
   ui.scene = await api("GET", "/api/scene");
   renderStudies();
-  if (ui.studies.length) await selectStudy(ui.studies[ui.studies.length - 1].id);
+  // A reload (or a restored tab) comes back to the study and run it showed: the address keeps
+  // them (#study=ID&run=ID), so the run panel of a live run is never lost to an F5.
+  const kept = new URLSearchParams(location.hash.slice(1));
+  const keptStudy = ui.studies.find((s) => String(s.id) === kept.get("study"));
+  const study = keptStudy ?? ui.studies[ui.studies.length - 1];
+  if (study) await selectStudy(study.id);
+  const keptRun = Number(kept.get("run"));
+  if (keptStudy && Number.isInteger(keptRun) && keptRun > 0) {
+    try {
+      await openRun(keptRun);
+    } catch (e) {
+      if (!(e instanceof ApiError && e.status === 404)) throw e;
+      say(`Run #${keptRun} in the address does not exist (any more).`, "error");
+    }
+  }
   pollLoop();
+}
+
+function rememberView() {
+  const parts = [];
+  if (ui.study) parts.push(`study=${ui.study.id}`);
+  if (ui.run) parts.push(`run=${ui.run.id}`);
+  history.replaceState(null, "", `${location.pathname}${location.search}${parts.length ? `#${parts.join("&")}` : ""}`);
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -155,6 +176,7 @@ async function selectStudy(id) {
   $("roster-panel").classList.remove("hidden");
   $("results-panel").classList.remove("hidden");
   renderStudies();
+  rememberView();
   await refreshRoster();
   await refreshResults();
 }
@@ -206,7 +228,12 @@ function renderRoster() {
     next.className = "cond";
     next.textContent = p.next_condition ?? "done";
     const act = tr.insertCell();
-    if (p.next_condition) {
+    // The server refuses a participant's next run while one is still ready or running (409).
+    const openRunOf = p.runs.map((id) => ui.runsById.get(id)).find((r) => r && ["ready", "running"].includes(r.status));
+    if (p.next_condition && openRunOf) {
+      act.className = "muted";
+      act.textContent = `run #${openRunOf.id} is ${openRunOf.status}`;
+    } else if (p.next_condition) {
       const b = document.createElement("button");
       b.type = "button";
       b.className = "small";
@@ -237,6 +264,7 @@ async function createRun(p) {
 
 async function openRun(id) {
   ui.run = await api("GET", `/api/runs/${id}`);
+  rememberView();
   $("run-panel").classList.remove("hidden");
   renderRun();
   renderSheet();

@@ -191,3 +191,34 @@ def test_a_run_simulating_in_another_tab_cannot_be_ended_from_the_dashboard(
         worker.join(timeout=180.0)
     assert outcome["r"].status_code == 200, outcome["r"].text
     page.locator("#run-status").filter(has_text="finished").wait_for(timeout=30_000)
+
+
+def test_a_reload_comes_back_to_the_open_run_and_the_roster_offers_no_second_run(
+    page: Any, live_server: LiveServer
+) -> None:
+    name = f"Reload study {uuid.uuid4().hex[:8]}"
+    run = live_server.new_run(name=name)
+    failed: list[str] = []
+    page.on("response", lambda r: failed.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+    open_run(page, live_server, name, run["id"])
+    page.locator("#run-title").filter(has_text=f"Run #{run['id']}").wait_for()
+    # Nothing the page asks for on the way is refused or missing.
+    assert failed == []
+    # The participant's run is ready: the roster says so instead of offering the next one,
+    # which the server would refuse (409).
+    row = page.locator("#roster tbody tr").filter(has_text=run["participant"])
+    assert row.get_by_role("button", name="run").count() == 0
+    assert f"run #{run['id']} is ready" in (row.locator("td").last.text_content() or "")
+    page.reload()
+    # Signed in from this tab's session: the same study and the same run panel, unasked.
+    page.locator("#study-title").filter(has_text=name).wait_for()
+    page.locator("#run-title").filter(has_text=f"Run #{run['id']}").wait_for()
+    assert page.locator("#run-panel").is_visible()
+    assert page.locator("#run-status").text_content() == "ready"
+    # An address naming a run that does not exist opens the study and says so.
+    study_id = page.evaluate("new URLSearchParams(location.hash.slice(1)).get('study')")
+    page.evaluate(f"location.hash = 'study={study_id}&run=999999'")
+    page.reload()
+    page.locator("#message").filter(has_text="Run #999999").wait_for()
+    page.locator("#study-title").filter(has_text=name).wait_for()
+    assert not page.locator("#run-panel").is_visible()
