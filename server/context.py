@@ -49,36 +49,39 @@ def layout_from_json(data: list[dict[str, Any]]) -> list[Placement]:
     ]
 
 
-class SimulatedRuns:
-    """The runs this server is simulating now (``POST /runs/{id}/simulate`` in progress).
+class RunClaims:
+    """The lifecycle request in progress on each run in this server: start, finish, abort,
+    restart or simulate (a simulation holds its claim until the simulated run has ended).
 
-    A simulated run is ``running`` in the database while its operator works through it, as a
-    live run is; the set tells the two apart. Finishing or aborting one then would end it
-    while the simulation kept recording into it and ended it again as finished, and a second
-    simulation of the same run would interleave two runs' samples and trials. Only this server
-    can act on the run (the station's lock, ``_own_station``), so a set in this process is the
-    whole truth.
+    Two requests on one run at once (a double click, a second tab, a start during a
+    simulation) would each see the run as it was before the other: both starts of an
+    interrupted run resume it, a start and a simulate of a ready run both record into it. A
+    request claims the run first and reads its status after the claim, so the second is refused
+    instead. Only this server acts on its station's runs (the station's lock and
+    ``run_control.own_station``), so claims in this process are the whole truth.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._runs: set[int] = set()
+        self._actions: dict[int, str] = {}
 
-    def begin(self, run_id: int) -> bool:
-        """Claim the run for a simulation; False when one is in progress already."""
+    def begin(self, run_id: int, action: str) -> str | None:
+        """Claim the run for ``action``; returns the action holding it instead, if one does."""
         with self._lock:
-            if run_id in self._runs:
-                return False
-            self._runs.add(run_id)
-            return True
+            holder = self._actions.get(run_id)
+            if holder is not None:
+                return holder
+            self._actions[run_id] = action
+            return None
 
     def end(self, run_id: int) -> None:
         with self._lock:
-            self._runs.discard(run_id)
+            self._actions.pop(run_id, None)
 
-    def __contains__(self, run_id: object) -> bool:
+    def action(self, run_id: int) -> str | None:
+        """The action in progress on the run, or None."""
         with self._lock:
-            return run_id in self._runs
+            return self._actions.get(run_id)
 
 
 @dataclass
@@ -104,7 +107,7 @@ class ServerContext:
     #: The operator sockets open now, by token (a re-issued console link closes the old ones).
     links: OpenLinks = field(default_factory=OpenLinks)
     #: The runs being simulated now (``POST /runs/{id}/simulate``).
-    simulating: SimulatedRuns = field(default_factory=SimulatedRuns)
+    claims: RunClaims = field(default_factory=RunClaims)
     #: The table and bin of this station: the simulator's world and the rig's bin check are
     #: built with it, and the console draws it (the operator socket's ``scene`` message).
     scene: SceneGeometry = field(default_factory=SceneGeometry)

@@ -39,6 +39,28 @@ def _get(session: Session, model: type[Any], ident: int, what: str, **kwargs: An
     return found
 
 
+def begin_write(session: Session) -> None:
+    """Begin the session's transaction as a writer, before it reads anything.
+
+    A request that reads and then writes on what it read (the next roster position, whether a
+    participant has a run open) must not interleave with another such request: on SQLite the
+    transaction begins IMMEDIATE (it takes the write lock first); on PostgreSQL the parent row is
+    locked as well (``lock``).
+    """
+    if session.in_transaction():
+        raise RuntimeError("begin_write must come before the transaction's first statement")
+    session.connection(execution_options={"sqlite_begin": "IMMEDIATE"})
+
+
+def lock(session: Session, row: Any, *relationships: str) -> None:
+    """Lock ``row`` against other writers until the transaction ends (PostgreSQL's FOR UPDATE;
+    SQLite has one writer at a time, see ``begin_write``) and read it and ``relationships``
+    again: what another request committed before the lock was granted is seen."""
+    session.refresh(row, with_for_update=True)
+    if relationships:
+        session.expire(row, list(relationships))
+
+
 # --- studies ---------------------------------------------------------------------------------
 def create_study(session: Session, *, name: str, protocol: Protocol) -> models.Study:
     study = models.Study(
@@ -84,6 +106,9 @@ def study_public(session: Session, study: models.Study) -> schemas.StudyPublic:
 def create_participant(
     session: Session, *, study: models.Study, code: str, protocol: Protocol
 ) -> models.Participant:
+    # The study's row is the roster's lock: two participants added at once (two dashboards,
+    # two stations) must not both take the same position, or both pass the code check.
+    lock(session, study, "participants")
     # Codes that differ only in case are one participant typed twice (p01 for P01), not two
     # people: refused as the same code. Codes are ASCII (the schema's pattern), so lower() is
     # the same on SQLite and PostgreSQL.
@@ -146,8 +171,17 @@ def create_run(
     protocol: Protocol,
     seed: int | None,
     station: str = "",
+    replacing: models.Run | None = None,
 ) -> tuple[models.Run, str]:
-    """A new run that keeps the counterbalanced order; returns it with its operator token."""
+    """A new run that keeps the counterbalanced order; returns it with its operator token.
+
+    Args:
+        replacing: the interrupted or aborted run this one restarts (``POST /runs/{id}/restart``);
+            any other run of the participant that is not over refuses the new one.
+    """
+    # The participant's row is the lock of its runs: two requests at once must not both see no
+    # open run and both create one.
+    lock(session, participant, "runs")
     expected = next_condition(participant)
     if expected is None:
         raise Conflict("this participant has finished every condition")
@@ -156,9 +190,21 @@ def create_run(
             f"counterbalancing: participant {participant.code} does {expected!r} next "
             f"(order {list(participant.condition_order)}), not {condition!r}"
         )
-    open_runs = [r for r in participant.runs if r.status in ("ready", "running")]
+    # An interrupted run is not over either: it resumes (start) or is restarted, never both;
+    # a new run beside it would give the participant two runs of one condition.
+    open_runs = [
+        r
+        for r in participant.runs
+        if r is not replacing
+        and (
+            r.status in ("ready", "running")
+            or (r.status == "interrupted" and restarted_as(session, r.id) is None)
+        )
+    ]
     if open_runs:
-        raise Conflict(f"run {open_runs[0].id} of this participant is still {open_runs[0].status}")
+        run_open = open_runs[0]
+        hint = "; start it to resume it, or restart it" if run_open.status == "interrupted" else ""
+        raise Conflict(f"run {run_open.id} of this participant is {run_open.status}{hint}")
     run_seed = seed if seed is not None else secrets.randbelow(2**31)
     layout = random_layout(protocol.catalog(), run_seed)
     token = secrets.token_urlsafe(24)
@@ -175,6 +221,20 @@ def create_run(
     session.add(run)
     session.flush()
     return run, token
+
+
+def restarted_as(session: Session, run_id: int) -> int | None:
+    """The run that replaced ``run_id`` through ``POST /runs/{id}/restart``, if any.
+
+    The old run keeps its status as a record, so the "restarted" event is what says it was
+    replaced: resuming it as well would give the participant two runs of one condition.
+    """
+    data = session.scalar(
+        sa.select(models.Event.data)
+        .where(models.Event.run_id == run_id, models.Event.kind == "restarted")
+        .limit(1)
+    )
+    return None if data is None else int(data["new_run"])
 
 
 def get_run(session: Session, *, run_id: int) -> models.Run:

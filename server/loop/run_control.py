@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime
 
 import sqlalchemy as sa
@@ -27,7 +29,7 @@ from studies.runner import participant_skill
 log = logging.getLogger(__name__)
 
 
-def _own_station(ctx: ServerContext, run: models.Run, action: str) -> None:
+def own_station(ctx: ServerContext, run: models.Run, action: str) -> None:
     """Only the run's station drives it: another station's loop is not this server's.
 
     A run with no station (made before stations existed, or straight through the data layer)
@@ -37,18 +39,65 @@ def _own_station(ctx: ServerContext, run: models.Run, action: str) -> None:
         run.station = ctx.station
     if run.station != ctx.station:
         raise crud.Conflict(
-            f"run {run.id} belongs to station {run.station!r}; {action} it on that station's "
+            f"run {run.id} belongs to station {run.station!r}; {action} on that station's "
             f"server (this is {ctx.station!r})"
         )
 
 
+_BUSY = {
+    "start": "being started",
+    "finish": "being finished",
+    "abort": "being aborted",
+    "restart": "being restarted",
+    "simulate": "being simulated; it ends by itself when the simulated participant is done "
+    "(usually within 30 s)",
+}
+
+
+@contextmanager
+def _claimed(
+    ctx: ServerContext,
+    session: Session,
+    run: models.Run,
+    action: str,
+    *,
+    writes_roster: bool = False,
+) -> Iterator[None]:
+    """Hold the run for one lifecycle request (``ServerContext.claims``), or refuse (409).
+
+    The run is read again after the claim, in a transaction begun after it (the request has
+    written nothing yet, so rolling back loses nothing): of two requests on one run, the
+    second sees what the first did, or is refused while the first is still at it.
+
+    Args:
+        writes_roster: the request adds a run to the participant (a restart): its transaction
+            begins as a writer (``crud.begin_write``), like every request that creates a run.
+    """
+    holder = ctx.claims.begin(run.id, action)
+    if holder is not None:
+        raise crud.Conflict(f"run {run.id} is {_BUSY[holder]}")
+    try:
+        session.rollback()
+        if writes_roster:
+            crud.begin_write(session)
+        session.refresh(run)
+        yield
+    finally:
+        ctx.claims.end(run.id)
+
+
 def start_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
     """Load the run into the control loop and start recording it."""
-    _own_station(ctx, run, "start")
+    with _claimed(ctx, session, run, "start"):
+        _start(ctx, session, run)
+
+
+def _start(ctx: ServerContext, session: Session, run: models.Run) -> None:
+    own_station(ctx, run, "start it")
     if run.status not in ("ready", "interrupted"):
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can start")
     if run.status == "interrupted":
-        replaced_by = _restarted_as(session, run.id)
+        replaced_by = crud.restarted_as(session, run.id)
         if replaced_by is not None:
             raise crud.Conflict(f"run {run.id} was restarted as run {replaced_by}; start that one")
     active = ctx.loop.active_run_id
@@ -247,12 +296,12 @@ def _store_missing_ticks(ctx: ServerContext, session: Session, run: models.Run) 
 def finish_run(
     ctx: ServerContext, session: Session, run: models.Run, *, abort: bool = False
 ) -> None:
-    _own_station(ctx, run, "finish")
-    if run.id in ctx.simulating:
-        raise crud.Conflict(
-            f"run {run.id} is being simulated; it ends by itself when the simulated participant "
-            "is done (usually within 30 s)"
-        )
+    with _claimed(ctx, session, run, "abort" if abort else "finish"):
+        _finish(ctx, session, run, abort=abort)
+
+
+def _finish(ctx: ServerContext, session: Session, run: models.Run, *, abort: bool) -> None:
+    own_station(ctx, run, "finish it")
     if run.status != "running":
         raise crud.Conflict(f"run {run.id} is {run.status}, not running")
     if ctx.loop.active_run_id == run.id:
@@ -266,12 +315,17 @@ def restart_run(ctx: ServerContext, session: Session, run: models.Run) -> tuple[
     The old run and everything it recorded stay in the database (status unchanged); the new run
     gets a new layout, seed and operator token.
     """
+    with _claimed(ctx, session, run, "restart", writes_roster=True):
+        return _restart(ctx, session, run)
+
+
+def _restart(ctx: ServerContext, session: Session, run: models.Run) -> tuple[models.Run, str]:
     if run.status not in ("interrupted", "aborted"):
         raise crud.Conflict(
             f"run {run.id} is {run.status}; only an interrupted or aborted run restarts"
         )
-    _own_station(ctx, run, "restart")
-    replaced_by = _restarted_as(session, run.id)
+    own_station(ctx, run, "restart it")
+    replaced_by = crud.restarted_as(session, run.id)
     if replaced_by is not None:
         raise crud.Conflict(f"run {run.id} was already restarted as run {replaced_by}")
     protocol = ctx.protocol(run.participant.study.protocol)
@@ -282,45 +336,25 @@ def restart_run(ctx: ServerContext, session: Session, run: models.Run) -> tuple[
         protocol=protocol,
         seed=None,
         station=ctx.station,
+        replacing=run,
     )
     session.add(models.Event(run_id=run.id, kind="restarted", data={"new_run": new_run.id}))
     session.commit()
     return new_run, token
 
 
-def _restarted_as(session: Session, run_id: int) -> int | None:
-    """The run that replaced ``run_id`` through :func:`restart_run`, if any.
-
-    The old run keeps its status as a record, so the "restarted" event is what says it was
-    replaced: resuming it as well would give the participant two runs of one condition.
-    """
-    data = session.scalar(
-        sa.select(models.Event.data)
-        .where(models.Event.run_id == run_id, models.Event.kind == "restarted")
-        .limit(1)
-    )
-    return None if data is None else int(data["new_run"])
-
-
 def simulate_run(ctx: ServerContext, session: Session, run: models.Run) -> None:
     """A simulated operator performs the whole run, recorded like a real one."""
     if ctx.settings.backend != "sim":
         raise crud.Conflict("simulated runs need the sim backend")
-    if not ctx.simulating.begin(run.id):
-        raise crud.Conflict(f"run {run.id} is being simulated already")
-    try:
+    # The claim lasts the whole simulation: meanwhile the run is running in the database, and
+    # finishing, aborting, starting or simulating it again is refused.
+    with _claimed(ctx, session, run, "simulate"):
         _simulate(ctx, session, run)
-    finally:
-        ctx.simulating.end(run.id)
 
 
 def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
-    # The run is read again after the claim, in a transaction begun after it (this request has
-    # written nothing yet): of two requests for one ready run, the second is refused rather
-    # than both seeing it ready.
-    session.rollback()
-    session.refresh(run)
-    _own_station(ctx, run, "simulate")
+    own_station(ctx, run, "simulate it")
     if run.status != "ready":
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can be simulated")
     study = run.participant.study

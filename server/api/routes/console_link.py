@@ -21,6 +21,7 @@ from fastapi import APIRouter, HTTPException, status
 from server.api.deps import Admin, Ctx, DbSession
 from server.api.schemas import LinkStatus, LinkStatusQuery, RunCreated
 from server.db import crud
+from server.loop import run_control
 from server.security import hash_token
 
 router = APIRouter(tags=["console links"])
@@ -34,6 +35,9 @@ def reissue_operator_token(run_id: int, session: DbSession, ctx: Ctx) -> RunCrea
     """A fresh console link for a ready or running run; the previous link stops working, and
     its open sockets with it."""
     run = crud.get_run(session, run_id=run_id)
+    # Only the run's station holds its open consoles: a link re-issued elsewhere would leave the
+    # old one driving the arm there.
+    run_control.own_station(ctx, run, "re-issue its console link")
     if run.status not in ("ready", "running"):
         raise HTTPException(
             status.HTTP_409_CONFLICT,

@@ -15,6 +15,7 @@ router = APIRouter(tags=["participants"], dependencies=[Admin])
 def create_participant(
     study_id: int, body: ParticipantCreate, session: DbSession, ctx: Ctx
 ) -> ParticipantPublic:
+    crud.begin_write(session)
     study = crud.get_study(session, study_id=study_id)
     participant = crud.create_participant(
         session, study=study, code=body.code, protocol=ctx.protocol(study.protocol)

@@ -17,6 +17,7 @@ router = APIRouter(tags=["runs"], dependencies=[Admin])
 
 @router.post("/participants/{participant_id}/runs", status_code=status.HTTP_201_CREATED)
 def create_run(participant_id: int, body: RunCreate, session: DbSession, ctx: Ctx) -> RunCreated:
+    crud.begin_write(session)
     participant = crud.get_participant(session, participant_id=participant_id)
     protocol = ctx.protocol(participant.study.protocol)
     run, token = crud.create_run(
