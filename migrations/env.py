@@ -13,7 +13,7 @@ import sqlalchemy as sa
 from alembic import context
 
 from server.config import get_settings
-from server.db.engine import make_engine
+from server.db.engine import lock_migrations, make_engine
 from server.db.models import Base
 
 config = context.config
@@ -61,6 +61,8 @@ def run_migrations_online() -> None:
         with engine.connect() as new_connection:
             _configure(new_connection)
             with context.begin_transaction():
+                # `alembic upgrade head` from a shell waits for a station that is upgrading too.
+                lock_migrations(new_connection)
                 context.run_migrations()
     finally:
         engine.dispose()

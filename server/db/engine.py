@@ -17,6 +17,13 @@ logger = logging.getLogger(__name__)
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
+#: The PostgreSQL advisory lock key that serialises schema upgrades across processes: the ASCII
+#: bytes of "riso-mig" as a big-endian signed 64-bit integer (0x7269736F2D6D6967). Fixed and our
+#: own; the station locks (server/station_lock.py) use hashes of names in the same key space,
+#: which a fixed key meets with negligible odds. Advisory locks are per database, so upgrades in
+#: different schemas of one database also wait for each other (harmless: each is short).
+MIGRATION_LOCK_KEY = 0x7269736F2D6D6967
+
 
 def make_engine(url: str | sa.URL, *, schema: str | None = None, **kwargs: Any) -> sa.Engine:
     """Creates an engine configured for this application's use of the database.
@@ -133,8 +140,37 @@ def alembic_config(url: str | sa.URL | None = None) -> Config:
     return config
 
 
+def lock_migrations(connection: sa.Connection) -> None:
+    """On PostgreSQL, waits for and takes the migration lock for the rest of the transaction.
+
+    Stations that share one database start at the same moment (a lab powers up together); without
+    this, two of them upgrading an empty database both find no ``alembic_version`` and both
+    create the schema, and the loser fails with a duplicate table or a UniqueViolation on
+    ``alembic_version``. A transaction-level lock is released by the commit or rollback that ends
+    the upgrade (or by the database when the holder dies), so it can never be left behind. It
+    must be taken before Alembic reads the schema: under READ COMMITTED (PostgreSQL's default,
+    which make_engine keeps) every statement after the wait sees what the winner committed, so the
+    waiter finds the schema at head and Alembic does nothing. SQLite needs nothing: one server
+    owns a SQLite file, and its write lock already serialises writers.
+
+    Args:
+        connection: The connection the migrations will run on, inside the transaction they run in.
+    """
+    if connection.dialect.name != "postgresql":
+        return
+    key = {"key": MIGRATION_LOCK_KEY}
+    if connection.scalar(sa.text("SELECT pg_try_advisory_xact_lock(:key)"), key):
+        return
+    # Say why start-up pauses: another station is upgrading (a large migration can take minutes).
+    logger.info("another process is upgrading the database schema; waiting for it to finish")
+    connection.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"), key)
+
+
 def upgrade_to_head(engine_or_url: sa.Engine | str | sa.URL, revision: str = "head") -> None:
     """Upgrades the database schema with Alembic, creating it in an empty database.
+
+    On PostgreSQL, concurrent upgrades of one database (stations started together) run one after
+    the other (:func:`lock_migrations`); the later ones find the schema upgraded and do nothing.
 
     Args:
         engine_or_url: An engine (its connection and settings such as a PostgreSQL ``schema=``
@@ -150,6 +186,7 @@ def upgrade_to_head(engine_or_url: sa.Engine | str | sa.URL, revision: str = "he
     try:
         config = alembic_config(engine.url)
         with engine.begin() as connection:
+            lock_migrations(connection)
             # env.py runs the migrations on this connection instead of making its own engine.
             config.attributes["connection"] = connection
             command.upgrade(config, revision)
