@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import secrets
+from collections.abc import Sequence
 from typing import Any
 
 import sqlalchemy as sa
@@ -319,15 +320,31 @@ def update_trial(
     note: str | None
 ) -> models.Trial:  # fmt: skip
     trial: models.Trial = _get(session, models.Trial, trial_id, "trial")
+    if success is None and failure_reason is not None:
+        # A reason alone recodes why a failed trial failed; a trial that succeeded has none.
+        if trial.success:
+            raise Conflict(
+                f"trial {trial_id} succeeded: a failure reason needs \"success\": false with it"
+            )
+        success = False
     if success is not None:
         trial.coded_success = success
         trial.coded_failure_reason = None if success else (failure_reason or "coded_failure")
-    elif failure_reason is not None:
-        trial.coded_failure_reason = failure_reason
     if note is not None:
         trial.note = note
+    run = trial.run
+    if success is not None and run.success is not None:
+        # The run's own success (GET /runs/{id}, runs export) follows the coding, as the
+        # results do: objects delivered, by the outcome that counts, over the objects.
+        run.success = run_success(run.trials, run.n_objects)
     session.flush()
     return trial
+
+
+def run_success(trials: Sequence[models.Trial], n_objects: int) -> float:
+    """A run's success rate: the objects some trial delivered (the coding counts), over all."""
+    delivered = {t.object for t in trials if t.success and t.object}
+    return min(len(delivered), n_objects) / max(n_objects, 1)
 
 
 def study_run_summaries(session: Session, *, study_id: int) -> list[RunSummary]:

@@ -353,6 +353,44 @@ def test_the_experimenters_coding_overrides_and_both_outcomes_are_kept(flow: Flo
             assert results["per_object_success"][run["condition"]][trial["object"]] == 0.0
 
 
+def test_a_coded_outcome_moves_the_runs_own_success_and_a_reason_alone_recodes_a_failure(
+    flow: Flow,
+) -> None:
+    run = flow.runs[-1]
+    stored = flow.client.get(f"/api/runs/{run['id']}", headers=AUTH).json()
+    delivered = next(t for t in stored["trials"] if t["success"] and t["object"])
+    resp = flow.client.patch(
+        f"/api/trials/{delivered['id']}", json={"success": False, "failure_reason": "x"},
+        headers=AUTH,
+    )  # fmt: skip
+    assert resp.status_code == 200, resp.text
+    after = flow.client.get(f"/api/runs/{run['id']}", headers=AUTH).json()
+    objects = {t["object"] for t in after["trials"] if t["success"] and t["object"]}
+    expected = len(objects) / after["n_objects"]
+    # The run's own figure, its export row and the results all count the coding.
+    assert after["metrics"]["success"] == pytest.approx(expected)
+    assert expected < stored["metrics"]["success"] or delivered["object"] in objects
+    exported = next(r for r in _json(flow, "runs") if r["run_id"] == run["id"])
+    assert exported["success"] == pytest.approx(expected)
+    # A reason alone on a failed trial recodes why it failed, and shows as its reason.
+    reason = flow.client.patch(
+        f"/api/trials/{delivered['id']}", json={"failure_reason": "slid off the pad"}, headers=AUTH
+    )
+    assert reason.status_code == 200, reason.text
+    assert reason.json()["success"] is False
+    assert reason.json()["failure_reason"] == "slid off the pad"
+    exported_trial = next(t for t in _json(flow, "trials") if t["trial_id"] == delivered["id"])
+    assert exported_trial["failure_reason"] == "slid off the pad"
+    # A trial that succeeded has no failure reason to recode: refused, and nothing changes.
+    flow.client.patch(f"/api/trials/{delivered['id']}", json={"success": True}, headers=AUTH)
+    refused = flow.client.patch(
+        f"/api/trials/{delivered['id']}", json={"failure_reason": "?"}, headers=AUTH
+    )
+    assert refused.status_code == 409, refused.text
+    restored = flow.client.get(f"/api/runs/{run['id']}", headers=AUTH).json()
+    assert restored["metrics"]["success"] == pytest.approx(stored["metrics"]["success"])
+
+
 def _bad_requests(flow: Flow) -> list[tuple[str, str, Any]]:
     study, run = flow.study["id"], flow.runs[0]
     participant, trial = flow.participants[1]["id"], run["trials"][0]["id"]
