@@ -261,8 +261,13 @@ def _build_locked(
     ctx.station_lock = lock
     loop.station_name = lock.station
     # Spool files left by an outage (or by a crash during one) are replayed as soon as the
-    # database answers.
+    # database answers: here once before anything reads the samples, so that a run the crash
+    # cut off has its cut-off trial end at its last sample, spooled or not.
     ctx.replayer = replayer
+    try:
+        replayer.replay_once()
+    except Exception:
+        log.exception("could not replay the spool at start-up; its thread retries")
     _mark_interrupted_runs(ctx)
     if start_loop:
         loop.start()

@@ -649,7 +649,45 @@ def test_a_run_finished_just_after_an_outage_gets_its_spooled_samples(tmp_path: 
         ctx.close()
 
 
-def _row(run_id: int, tick: int) -> SampleRow:
+def test_a_trial_cut_off_during_an_outage_ends_at_its_last_spooled_sample(tmp_path: Path) -> None:
+    """A crash during a database outage leaves samples in the spool only; the start-up that
+    marks the run interrupted replays them first, so the cut-off trial ends where its samples
+    end, not where the database's last ones did."""
+    settings = Settings(database_url=None, data_dir=tmp_path / "data", admin_token=ADMIN_TOKEN)
+    ctx = build_context(settings, start_loop=False)
+    try:
+        assert ctx.replayer is not None
+        ctx.replayer.stop()  # the outage: nothing replays before the crash
+        run_id = _new_run(ctx, "outage crash")
+        with ctx.sessions.begin() as session:
+            run = crud.get_run(session, run_id=run_id)
+            run.status = "running"
+            run.station = ctx.station
+            session.add(models.Trial(run_id=run_id, index=0, object="", grasp="", started_t_s=0.5))
+        n = 300
+        FileSpool(settings.data_dir / "spool").spill(
+            [_row(run_id, tick, trial_index=0) for tick in range(n)]
+        )
+    finally:
+        ctx.close()  # the crash, as far as the database can tell: the run is still running
+    ctx = build_context(settings, start_loop=False)
+    try:
+        with ctx.sessions() as session:
+            run = crud.get_run(session, run_id=run_id)
+            stored = session.scalar(
+                sa.select(sa.func.count()).where(models.Sample.run_id == run_id)
+            )
+            assert run.status == "interrupted"
+            assert stored == n
+            (trial,) = run.trials
+            assert trial.ended_t_s == pytest.approx((n - 1) * PERIOD_S)
+            assert trial.duration_s == pytest.approx((n - 1) * PERIOD_S - 0.5)
+            assert trial.auto_failure_reason == "interrupted"
+    finally:
+        ctx.close()
+
+
+def _row(run_id: int, tick: int, *, trial_index: int | None = None) -> SampleRow:
     record = replace(
         TickRecord.empty(),
         ee_m=np.array([0.3 + 0.001 * tick, 0.0, 0.3]),
@@ -667,6 +705,6 @@ def _row(run_id: int, tick: int) -> SampleRow:
         tick=tick,
         t_s=tick * PERIOD_S,
         loop_dt_s=PERIOD_S,
-        trial_index=None,
+        trial_index=trial_index,
         snapshot=GamepadSnapshot((0.0, -1.0, 0.0, 0.0), (0.0,) * N_BUTTONS),
     )
