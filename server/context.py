@@ -83,6 +83,17 @@ class RunClaims:
         with self._lock:
             return self._actions.get(run_id)
 
+    def wait_until_none(self, action: str, timeout_s: float) -> bool:
+        """Wait until no run is claimed for ``action``; False if some still is at the timeout."""
+        deadline_s = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                if action not in self._actions.values():
+                    return True
+            if time.monotonic() >= deadline_s:
+                return False
+            time.sleep(0.01)
+
 
 @dataclass
 class ServerContext:
@@ -108,6 +119,9 @@ class ServerContext:
     links: OpenLinks = field(default_factory=OpenLinks)
     #: The runs being simulated now (``POST /runs/{id}/simulate``).
     claims: RunClaims = field(default_factory=RunClaims)
+    #: Set when the server begins to stop (the signal, before uvicorn's graceful wait): a
+    #: simulation in progress gives up at its next tick (``run_control``).
+    stopping: threading.Event = field(default_factory=threading.Event)
     #: The table and bin of this station: the simulator's world and the rig's bin check are
     #: built with it, and the console draws it (the operator socket's ``scene`` message).
     scene: SceneGeometry = field(default_factory=SceneGeometry)
@@ -150,6 +164,10 @@ class ServerContext:
         written goes to the spool as the writer closes); the run is marked interrupted, so it
         can be resumed; then :meth:`close` closes the devices and the station's locks.
         """
+        self.stopping.set()
+        # A simulation ends its run as aborted at its next tick; let it, before the writers close.
+        if not self.claims.wait_until_none("simulate", timeout_s=3.0):
+            log.warning("a simulation did not stop within 3 s; its run stays running on record")
         run_id = self.loop.active_run_id if self.loop.active_status == "running" else None
         if run_id is not None:
             try:
@@ -291,7 +309,9 @@ def _mark_interrupted_runs(ctx: ServerContext) -> None:
             )
         ).all()
         for run in stale:
-            run.status = "interrupted"
+            # A simulation cut off is not resumed (its operator and the robot's live loop would
+            # carry on one run): it is aborted, and Restart gives a fresh run.
+            run.status = "aborted" if run.simulated else "interrupted"
             # A trial cut off by the crash ends as a failure with that reason (it can be coded),
             # at its last stored sample: its real duration up to the crash.
             for trial in run.trials:
@@ -307,8 +327,8 @@ def _mark_interrupted_runs(ctx: ServerContext) -> None:
                     trial.duration_s = end_t_s - trial.started_t_s
                     trial.auto_success = False
                     trial.auto_failure_reason = "interrupted"
-            session.add(models.Event(run_id=run.id, kind="interrupted", data={"reason": "restart"}))
-            log.warning("run %d was running when the server stopped: marked interrupted", run.id)
+            session.add(models.Event(run_id=run.id, kind=run.status, data={"reason": "restart"}))
+            log.warning("run %d was running when the server stopped: marked %s", run.id, run.status)
 
 
 def new_operator_token() -> str:

@@ -12,7 +12,7 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from pathlib import Path
 from types import FrameType
 
@@ -45,6 +45,8 @@ class _Server(uvicorn.Server):
     """
 
     received: list[int]
+    #: Called at the first signal, before uvicorn's graceful wait for open requests.
+    on_stop: Callable[[], None] | None = None
 
     @contextlib.contextmanager
     def capture_signals(self) -> Generator[None, None, None]:
@@ -55,6 +57,8 @@ class _Server(uvicorn.Server):
 
         def on_signal(sig: int, frame: FrameType | None) -> None:
             self.received.append(sig)
+            if self.on_stop is not None:
+                self.on_stop()
             self.handle_exit(sig, frame)
 
         handled = (signal.SIGINT, signal.SIGTERM)
@@ -171,6 +175,9 @@ def serve(
         timeout_graceful_shutdown=GRACEFUL_HTTP_S,
     )
     server = _Server(config)
+    # A simulated run in progress must give up within uvicorn's graceful wait (its request
+    # would hold the stop for as long as the run takes, then find the writers closed).
+    server.on_stop = ctx.stopping.set
     try:
         server.run(sockets=listeners)
     finally:

@@ -324,7 +324,7 @@ def update_trial(
         # A reason alone recodes why a failed trial failed; a trial that succeeded has none.
         if trial.success:
             raise Conflict(
-                f"trial {trial_id} succeeded: a failure reason needs \"success\": false with it"
+                f'trial {trial_id} succeeded: a failure reason needs "success": false with it'
             )
         success = False
     if success is not None:

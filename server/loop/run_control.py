@@ -96,6 +96,10 @@ def _start(ctx: ServerContext, session: Session, run: models.Run) -> None:
     own_station(ctx, run, "start it")
     if run.status not in ("ready", "interrupted"):
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can start")
+    if run.status == "interrupted" and run.simulated:
+        # Start-up aborts a simulation cut off by a crash; a run marked otherwise before that
+        # rule would carry on a simulated run live.
+        raise crud.Conflict(f"run {run.id} was a simulation cut off; restart it for a fresh run")
     if run.status == "interrupted":
         replaced_by = crud.restarted_as(session, run.id)
         if replaced_by is not None:
@@ -199,14 +203,21 @@ def _start(ctx: ServerContext, session: Session, run: models.Run) -> None:
     session.commit()
 
 
-def _finalise(ctx: ServerContext, session: Session, run: models.Run, *, status: str) -> None:
+def _finalise(
+    ctx: ServerContext,
+    session: Session,
+    run: models.Run,
+    *,
+    status: str,
+    flush_timeout_s: float = 30.0,
+) -> None:
     # Release this request's transaction before waiting on the writer threads: on SQLite a
     # writing request holds the database's write lock, and they need it to finish.
     session.commit()
     # Everything the run wrote must be durable before its metrics are computed from it.
-    ctx.writer.flush(30.0)
-    ctx.db.flush(30.0)
-    if ctx.replayer is not None:
+    ctx.writer.flush(flush_timeout_s)
+    ctx.db.flush(flush_timeout_s)
+    if ctx.replayer is not None and not ctx.stopping.is_set():
         # Samples spooled during a database outage are in no table until replayed, and the
         # replayer only looks every few seconds: a run finished just after the database came
         # back would get its metrics from part of its samples.
@@ -378,21 +389,33 @@ def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
     dt_s = backend.dt_s
 
     def record(tick: StationTick) -> None:
+        if ctx.stopping.is_set():
+            raise _ServerStopping
         recorder.record(tick, dt_s)
         if recorder.tick_index % 2000 == 0:
             # Let the writer keep up: the simulated run is far faster than real time.
             _backpressure(ctx)
 
     started = datetime.now()
-    result = studies_runner.simulate_run(
-        protocol,
-        run.condition,
-        skill,
-        run.seed,
-        participant=run.participant.code,
-        station=station,
-        on_tick=record,
-    )
+    try:
+        result = studies_runner.simulate_run(
+            protocol,
+            run.condition,
+            skill,
+            run.seed,
+            participant=run.participant.code,
+            station=station,
+            on_tick=record,
+        )
+    except _ServerStopping:
+        # The server is stopping (SIGTERM): the writers close within seconds, and a simulated
+        # run is not resumed, so it ends here as aborted, on record with what it stored.
+        log.warning("the server is stopping: simulated run %d aborted", run.id)
+        _finalise(ctx, session, run, status="aborted", flush_timeout_s=1.0)
+        raise crud.Conflict(
+            f"the server is stopping: the simulation of run {run.id} was abandoned and the run "
+            "aborted (restart it for a fresh run)"
+        ) from None
     log.info(
         "simulated run %d: %.0f s of robot time in %.1f s",
         run.id,
@@ -402,7 +425,11 @@ def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
     _finalise(ctx, session, run, status="finished")
 
 
+class _ServerStopping(Exception):
+    """Raised from a simulated run's tick when the server begins to stop."""
+
+
 def _backpressure(ctx: ServerContext) -> None:
     stats = ctx.writer.stats()
-    if stats.queued > 20_000:
+    if stats.queued > 20_000 and not ctx.stopping.is_set():
         ctx.writer.flush(30.0)

@@ -687,6 +687,32 @@ def test_a_trial_cut_off_during_an_outage_ends_at_its_last_spooled_sample(tmp_pa
         ctx.close()
 
 
+def test_a_simulated_run_cut_off_by_a_crash_is_aborted_not_resumable(tmp_path: Path) -> None:
+    """Resuming a cut-off simulation would carry on a simulated run with the live loop (and its
+    clock from the last stored sample, behind trials already stored): start-up aborts it."""
+    settings = Settings(database_url=None, data_dir=tmp_path / "data", admin_token=ADMIN_TOKEN)
+    ctx = build_context(settings, start_loop=False)
+    try:
+        run_id = _new_run(ctx, "simulation crash")
+        with ctx.sessions.begin() as session:
+            run = crud.get_run(session, run_id=run_id)
+            run.status, run.simulated, run.station = "running", True, ctx.station
+    finally:
+        ctx.close()
+    ctx = build_context(settings, start_loop=False)
+    try:
+        with ctx.sessions() as session:
+            assert crud.get_run(session, run_id=run_id).status == "aborted"
+            with pytest.raises(crud.Conflict, match="only a ready run can start"):
+                run_control.start_run(ctx, session, crud.get_run(session, run_id=run_id))
+            new_run, _token = run_control.restart_run(
+                ctx, session, crud.get_run(session, run_id=run_id)
+            )
+            assert new_run.status == "ready" and new_run.id != run_id
+    finally:
+        ctx.close()
+
+
 def _row(run_id: int, tick: int, *, trial_index: int | None = None) -> SampleRow:
     record = replace(
         TickRecord.empty(),

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import signal
 import sqlite3
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
 from server.config import SQLITE_FILE_NAME
@@ -100,5 +102,64 @@ def test_a_signal_mid_run_stops_gracefully_and_the_run_resumes(
         finished = served.api.post(f"/api/runs/{run['id']}/finish")
         assert finished.status_code == 200 and finished.json()["status"] == "finished"
         assert finished.json()["data_complete"] is True
+    finally:
+        served.stop()
+
+
+def test_a_signal_during_a_simulated_run_aborts_it_and_stops_in_seconds(tmp_path: Path) -> None:
+    """A simulation runs in a request as fast as the machine allows: the stop must not wait for
+    it to end (a run takes tens of seconds) nor let it record into closed writers."""
+    data_dir = tmp_path / "data"
+    db_path = data_dir / SQLITE_FILE_NAME
+    served = serve(data_dir, log_dir=tmp_path)
+    try:
+        api = served.api
+        study = api.post("/api/studies", json={"name": "stop during simulation"}).json()
+        participant = api.post(
+            f"/api/studies/{study['id']}/participants", json={"code": "P01"}
+        ).json()
+        run = api.post(
+            f"/api/participants/{participant['id']}/runs",
+            json={"condition": participant["next_condition"], "seed": 3},
+        ).json()
+        outcome: dict[str, Any] = {}
+
+        def simulate() -> None:
+            try:
+                outcome["r"] = api.post(f"/api/runs/{run['id']}/simulate", timeout=120.0)
+            except httpx.TransportError as exc:  # the server closed the request at its stop
+                outcome["r"] = exc
+
+        worker = threading.Thread(target=simulate)
+        worker.start()
+        deadline_s = time.monotonic() + 60.0
+        while not _rows(db_path, "SELECT 1 FROM samples WHERE run_id = ? LIMIT 1", run["id"]):
+            assert worker.is_alive() and time.monotonic() < deadline_s, outcome
+            time.sleep(0.05)
+        code, stop_s = stop(served, signal.SIGTERM)
+        worker.join(timeout=30.0)
+        log_text = served.log_path.read_text(errors="replace")
+        assert code == 0, log_text
+        _report("SIGTERM during a simulated run: exit after %.2f s", stop_s)
+        assert stop_s <= MAX_STOP_S, log_text
+        response = outcome["r"]
+        if isinstance(response, httpx.Response):
+            assert response.status_code == 409 and "stopping" in response.text, response.text
+        (status,) = _rows(db_path, "SELECT status FROM runs WHERE id = ?", run["id"])[0]
+        assert status == "aborted", log_text
+        # Nothing was recorded after the run ended: its samples are one unbroken run of ticks.
+        ticks = [t for (t,) in _rows(db_path, "SELECT tick FROM samples WHERE run_id = ? "
+                                              "ORDER BY tick", run["id"])]  # fmt: skip
+        assert ticks == list(range(len(ticks)))
+        ends = _rows(db_path, "SELECT data FROM events WHERE run_id = ? AND kind = 'run_end'",
+                     run["id"])  # fmt: skip
+        assert len(ends) == 1 and "aborted" in ends[0][0]
+
+        # --- the next start offers a fresh run of the condition, never a resume --------------
+        served = serve(data_dir, log_dir=tmp_path)
+        resumed = served.api.post(f"/api/runs/{run['id']}/start")
+        assert resumed.status_code == 409, resumed.text
+        fresh = served.api.post(f"/api/runs/{run['id']}/restart")
+        assert fresh.status_code == 201, fresh.text
     finally:
         served.stop()
