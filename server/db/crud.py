@@ -347,12 +347,35 @@ def run_success(trials: Sequence[models.Trial], n_objects: int) -> float:
     return min(len(delivered), n_objects) / max(n_objects, 1)
 
 
+def study_incomplete_runs(session: Session, *, study_id: int) -> list[models.Run]:
+    """Finished runs of a study whose samples are not all stored (``data_complete`` false: a
+    storage fault lost ticks): the results leave them out rather than count part of a run."""
+    return list(
+        session.scalars(
+            sa.select(models.Run)
+            .join(models.Participant)
+            .where(
+                models.Participant.study_id == study_id,
+                models.Run.status == "finished",
+                models.Run.data_complete.is_(False),
+            )
+            .options(selectinload(models.Run.participant), selectinload(models.Run.gaps))
+            .order_by(models.Participant.position, models.Run.id)
+        )
+    )
+
+
 def study_run_summaries(session: Session, *, study_id: int) -> list[RunSummary]:
-    """Finished runs of a study as the analysis wants them (the experimenter's coding counts)."""
+    """Finished runs of a study with all their samples, as the analysis wants them (the
+    experimenter's coding counts)."""
     runs = session.scalars(
         sa.select(models.Run)
         .join(models.Participant)
-        .where(models.Participant.study_id == study_id, models.Run.status == "finished")
+        .where(
+            models.Participant.study_id == study_id,
+            models.Run.status == "finished",
+            models.Run.data_complete.is_not(False),
+        )
         .options(selectinload(models.Run.trials), selectinload(models.Run.participant))
         .order_by(models.Participant.position, models.Run.id)
     ).all()

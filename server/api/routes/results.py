@@ -21,31 +21,56 @@ def _results(session: DbSession, study_id: int) -> dict[str, Any]:
     spec = study.protocol_spec
     objects = [{"name": o["name"], "grasp": o["grasp"]} for o in spec["objects"]]
     summaries = crud.study_run_summaries(session, study_id=study_id)
+    incomplete = [
+        {
+            "run": run.id,
+            "participant": run.participant.code,
+            "condition": run.condition,
+            "missing_ticks": [[g.first_tick, g.last_tick] for g in run.gaps if g.kind == "lost"],
+        }
+        for run in crud.study_incomplete_runs(session, study_id=study_id)
+    ]
     conditions = tuple(spec["conditions"])
     results = analyze(summaries, objects=objects, conditions=conditions)
     results["provenance"] = crud.study_results_provenance(session, study=study)
-    results["partial"] = _partial_participants(summaries, conditions)
+    results["partial"] = _partial_participants(summaries, conditions, incomplete)
+    # Additions to the contract's JSON, as "partial" is: finished runs left out because a
+    # storage fault lost some of their ticks (their metrics would come from part of the run).
+    results["incomplete_runs"] = incomplete
     return results
 
 
 def _partial_participants(
-    summaries: list[RunSummary], conditions: tuple[str, ...]
+    summaries: list[RunSummary], conditions: tuple[str, ...], incomplete: list[dict[str, Any]]
 ) -> list[dict[str, Any]]:
-    """Participants with a finished run in some but not every condition (an addition to the
-    contract's JSON): the paired tests leave them out, and the page says so with the reason."""
+    """Participants with a complete finished run in some but not every condition (an addition
+    to the contract's JSON): the paired tests leave them out, and the page says so with the
+    reason."""
     done: dict[str, list[str]] = {}
     for s in summaries:
         done.setdefault(s.participant, []).append(s.condition)
+    lost: dict[tuple[str, str], int] = {
+        (r["participant"], r["condition"]): r["run"] for r in incomplete
+    }
+    for code, _condition in lost:
+        done.setdefault(code, [])
     partial = []
     for code, have in done.items():
         missing = [c for c in conditions if c not in have]
         if missing:
+            reasons = [
+                f"run {lost[(code, c)]} ({c}) lost ticks to a storage fault"
+                for c in missing
+                if (code, c) in lost
+            ]
             partial.append(
                 {
                     "participant": code,
                     "finished": [c for c in conditions if c in have],
                     "missing": missing,
-                    "reason": f"no finished {' or '.join(missing)} run: a paired test needs both",
+                    "reason": "; ".join(reasons)
+                    + ("; " if reasons else "")
+                    + f"no complete finished {' or '.join(missing)} run: a paired test needs both",
                 }
             )
     return partial

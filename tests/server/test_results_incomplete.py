@@ -1,0 +1,89 @@
+"""A finished run that lost ticks to a storage fault (``data_complete`` false) is left out of the
+results, with the reason, instead of counting metrics computed from part of the run."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import jsonschema
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.context import ServerContext
+from server.db import crud, models
+from tests.server.api_fixtures import AUTH, server_context
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+RESULTS_SCHEMA = json.loads((REPO_ROOT / "studies" / "results.schema.json").read_text())
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def server(backend: str, tmp_path: Path) -> Iterator[tuple[TestClient, ServerContext]]:
+    with server_context(backend, tmp_path / "server", start_loop=False) as ctx:
+        app = create_app(ctx.settings, context=ctx)
+        with TestClient(app, raise_server_exceptions=False) as client:
+            yield client, ctx
+
+
+def _finished_runs(ctx: ServerContext, codes: list[str]) -> tuple[int, dict[str, list[int]]]:
+    """A study whose participants each finished both conditions, straight through the data
+    layer; returns the study's id and each participant's run ids in condition order."""
+    protocol = ctx.protocol("riso-2023")
+    runs: dict[str, list[int]] = {}
+    with ctx.sessions() as session:
+        study = crud.create_study(session, name="storage fault", protocol=protocol)
+        for k, code in enumerate(codes):
+            participant = crud.create_participant(
+                session, study=study, code=code, protocol=protocol
+            )
+            for condition in participant.condition_order:
+                run, _ = crud.create_run(
+                    session, participant=participant, condition=condition, protocol=protocol,
+                    seed=k, station=ctx.station,
+                )  # fmt: skip
+                run.status = "finished"
+                run.success, run.grasp_time_s = (0.8, 30.0) if condition == "human" else (0.6, 40.0)
+                run.grasp_distance_m, run.input_time_s = 1.0, 10.0 + k
+                session.flush()
+                runs.setdefault(code, []).append(run.id)
+        session.commit()
+        return int(study.id), runs
+
+
+def test_a_run_that_lost_ticks_is_left_out_of_the_results_with_the_reason(
+    server: tuple[TestClient, ServerContext],
+) -> None:
+    client, ctx = server
+    study_id, runs = _finished_runs(ctx, ["P01", "P02", "P03"])
+    complete = client.get(f"/api/studies/{study_id}/results", headers=AUTH).json()
+    assert complete["participants"] == 3 and complete["incomplete_runs"] == []
+    lossy = runs["P02"][1]
+    with ctx.sessions.begin() as session:
+        run = session.get(models.Run, lossy)
+        assert run is not None
+        run.data_complete = False
+        session.add(models.RunGap(run_id=lossy, kind="lost", first_tick=1200, last_tick=1349))
+        condition = run.condition
+    resp = client.get(f"/api/studies/{study_id}/results", headers=AUTH)
+    assert resp.status_code == 200, resp.text
+    results = resp.json()
+    jsonschema.Draft202012Validator(RESULTS_SCHEMA).validate(results)
+    # P02 is no pair any more: the paired tests rest on the other two.
+    assert results["participants"] == 2
+    assert results["metrics"]["success"]["df"] == 1
+    assert results["incomplete_runs"] == [
+        {
+            "run": lossy,
+            "participant": "P02",
+            "condition": condition,
+            "missing_ticks": [[1200, 1349]],
+        }
+    ]
+    (partial,) = results["partial"]
+    assert partial["participant"] == "P02" and partial["missing"] == [condition]
+    assert f"run {lossy} ({condition}) lost ticks to a storage fault" in partial["reason"]
