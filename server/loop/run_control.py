@@ -411,6 +411,7 @@ def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
         # The server is stopping (SIGTERM): the writers close within seconds, and a simulated
         # run is not resumed, so it ends here as aborted, on record with what it stored.
         log.warning("the server is stopping: simulated run %d aborted", run.id)
+        recorder.close_open_trials("server_stopped", recorder.run_t(station.state.t_s))
         _finalise(ctx, session, run, status="aborted", flush_timeout_s=1.0)
         raise crud.Conflict(
             f"the server is stopping: the simulation of run {run.id} was abandoned and the run "

@@ -351,6 +351,10 @@ def test_the_experimenters_coding_overrides_and_both_outcomes_are_kept(flow: Flo
         others = [t for t in run["trials"] if t["object"] == trial["object"] and t is not trial]
         if not any(t["auto_success"] for t in others):
             assert results["per_object_success"][run["condition"]][trial["object"]] == 0.0
+    # Coded back to what it was: the module's tests share the flow, in any order, and the run's
+    # own success follows the coding.
+    back = flow.client.patch(f"/api/trials/{trial['id']}", json={"success": True}, headers=AUTH)
+    assert back.status_code == 200, back.text
 
 
 def test_a_coded_outcome_moves_the_runs_own_success_and_a_reason_alone_recodes_a_failure(

@@ -154,6 +154,10 @@ def test_a_signal_during_a_simulated_run_aborts_it_and_stops_in_seconds(tmp_path
         ends = _rows(db_path, "SELECT data FROM events WHERE run_id = ? AND kind = 'run_end'",
                      run["id"])  # fmt: skip
         assert len(ends) == 1 and "aborted" in ends[0][0]
+        # The trial under way at the stop is closed, with the reason.
+        trials = _rows(db_path, "SELECT ended_t_s, auto_failure_reason FROM trials WHERE "
+                                "run_id = ? ORDER BY \"index\"", run["id"])  # fmt: skip
+        assert trials and all(t[0] is not None for t in trials), trials
 
         # --- the next start offers a fresh run of the condition, never a resume --------------
         served = serve(data_dir, log_dir=tmp_path)
