@@ -672,6 +672,23 @@ class SampleWriter:
                 self._note_lost(row.run_id, row.tick, row.tick)
         self._set_alerts()
 
+    def write_now(self, batch: Sequence[SampleRow]) -> tuple[int, int]:
+        """Inserts a batch at once, on the caller's thread, bypassing the queue: the spool's
+        replay, whose rows are already durable in their file and must stay there until the
+        database has them (``server.db.spool``). Never spills and never counts rows as lost.
+
+        Returns:
+            (rows written, rows rejected by the database).
+
+        Raises:
+            Exception: whatever the database raised; nothing of the batch is then written.
+        """
+        written, rejected = self._write(batch)
+        with self._lock:
+            self._written += written
+            self._rejected += rejected
+        return written, rejected
+
     def _write(self, batch: Sequence[SampleRow]) -> tuple[int, int]:
         """Inserts a batch in one transaction; returns (rows written, rows rejected)."""
         params = [_params(row) for row in batch]

@@ -136,6 +136,10 @@ def _empty(path: Path) -> bool:
         return False
 
 
+#: Rows per transaction when a spool file is written back (ours: as the writer's own batches).
+REPLAY_BATCH_ROWS = 2000
+
+
 class SpoolReplayer:
     """Replays spool files through the writer whenever the database answers."""
 
@@ -170,7 +174,7 @@ class SpoolReplayer:
     def _replay_locked(self) -> int:
         if not self.spool.pending_files() or not self._database_up():
             return 0
-        # The database is back: this outage's file is complete.
+        # The database answers: this outage's file is complete.
         self.spool.close_file()
         total = 0
         for path in self.spool.files():
@@ -179,21 +183,31 @@ class SpoolReplayer:
                 with contextlib.suppress(OSError):
                     path.unlink()
                 continue
+            # Written straight to the database in batches, not through the writer's queue: a
+            # database that answers but cannot write (SQLite on a full disk answers SELECT 1)
+            # would make the writer spill the rows again, or lose them when the spool is full
+            # too, and the file would go all the same. Here any failure keeps the file whole for
+            # the next try (a row written twice is stored once: the key is (run_id, tick)).
             rows = 0
-            for row in read_spool(path):
-                while not self.writer.submit(row):
-                    # The queue is full (a live run is writing too): let it drain.
-                    self.writer.flush(5.0)
-                rows += 1
-            # flush() is true once every row is durable: written, or spilled again to a new spool
-            # file if the database went away once more. Either way this file can go.
-            if self.writer.flush(60.0):
-                path.unlink()
-                total += rows
-                log.info("replayed %d spooled sample(s) from %s", rows, path.name)
-            else:
-                log.warning("replay of %s did not complete; will retry", path.name)
+            try:
+                batch: list[SampleRow] = []
+                for row in read_spool(path):
+                    batch.append(row)
+                    if len(batch) == REPLAY_BATCH_ROWS:
+                        rows += sum(self.writer.write_now(batch))
+                        batch = []
+                if batch:
+                    rows += sum(self.writer.write_now(batch))
+            except Exception as exc:
+                log.warning(
+                    "replay of %s did not complete (%s); kept for the next try",
+                    path.name,
+                    str(exc).splitlines()[0],
+                )
                 break
+            path.unlink()
+            total += rows
+            log.info("replayed %d spooled sample(s) from %s", rows, path.name)
         self.replayed += total
         return total
 

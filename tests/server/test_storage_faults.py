@@ -199,3 +199,72 @@ def test_an_empty_spool_file_is_dropped_not_retried_for_ever(tmp_path: Path) -> 
     finally:
         writer.close(timeout_s=0.5)
         engine.dispose()
+
+
+def test_a_replay_into_a_database_that_answers_but_cannot_write_keeps_the_spool_file(
+    tmp_path: Path,
+) -> None:
+    """SQLite on a full disk answers SELECT 1 but refuses every write. Replaying then must keep
+    the spooled rows where they are safe, in their file, however the writer would fare with
+    them (here its own spool is unusable too, as on the same full disk)."""
+    import sqlalchemy as sa
+    from sqlalchemy.orm import Session
+
+    from server.db import models
+    from server.db.engine import make_engine, upgrade_to_head
+    from server.db.sample_writer import SampleWriter
+    from server.db.spool import FileSpool, SpoolReplayer, read_spool
+    from tests.server.helpers import add_study_tree, sample_row
+
+    db_path = tmp_path / "db.sqlite3"
+    writable = make_engine(f"sqlite:///{db_path}")
+    upgrade_to_head(writable)
+    with Session(writable) as session:
+        run_id = add_study_tree(session).runs[0].id
+        session.commit()
+    read_only = make_engine(f"sqlite:///{db_path}")
+
+    @sa.event.listens_for(read_only, "connect")
+    def _refuse_writes(dbapi_connection: Any, _record: Any) -> None:
+        dbapi_connection.execute("PRAGMA query_only = ON")
+
+    spool = FileSpool(tmp_path / "spool")
+    spool.spill([sample_row(run_id, tick) for tick in range(300)])
+    spool.close_file()
+    (spooled,) = spool.files()
+    writer = SampleWriter(read_only, retry_max_s=0.05, spill_after_s=0.05, spool=_FullSpool())
+    try:
+        replayer = SpoolReplayer(spool, writer, read_only, interval_s=3600.0)
+        try:
+            assert replayer.replay_once() == 0
+            assert spooled.exists(), "the spooled rows were deleted without being stored"
+            assert sum(1 for _ in read_spool(spooled)) == 300
+        finally:
+            replayer.stop()
+    finally:
+        writer.close(timeout_s=0.5)
+        read_only.dispose()
+    # Space again: the same file goes in whole, once.
+    writer = SampleWriter(writable)
+    try:
+        replayer = SpoolReplayer(spool, writer, writable, interval_s=3600.0)
+        try:
+            assert replayer.replay_once() == 300
+        finally:
+            replayer.stop()
+        assert not spooled.exists()
+        with writable.connect() as connection:
+            stored = connection.execute(
+                sa.select(sa.func.count()).where(models.Sample.run_id == run_id)
+            ).scalar()
+        assert stored == 300
+    finally:
+        writer.close()
+        writable.dispose()
+
+
+class _FullSpool:
+    """A spool on a full disk: every spill fails."""
+
+    def spill(self, rows: Any) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
