@@ -33,7 +33,7 @@ import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.db.models import Participant, Run, Sample, Trial
+from server.db.models import Participant, Run, RunGap, Sample, Trial
 from server.db.packing import F32_LE
 
 ExportKind = Literal["runs", "trials", "samples"]
@@ -60,6 +60,10 @@ EXPORT_COLUMNS: dict[ExportKind, tuple[str, ...]] = {
         # compact JSON text (studies.provenance), so that a spreadsheet keeps it in one cell.
         "code_version",
         "provenance",
+        # 0 when a storage fault lost ticks of the run: its metrics then come from part of it
+        # (the results leave it out); the lost tick ranges, "first-last" separated by spaces.
+        "data_complete",
+        "missing_ticks",
     ),
     "trials": (
         "trial_id",
@@ -432,10 +436,30 @@ def _runs_select(study_id: int) -> sa.Select[*tuple[Any, ...]]:
             Run.simulated,
             Run.created_at,
             Run.provenance,
+            Run.data_complete,
+            _missing_ticks(),
         )
         .join(Participant, Participant.id == Run.participant_id)
         .where(Participant.study_id == study_id)
         .order_by(Participant.position, Run.id)
+    )
+
+
+def _missing_ticks() -> sa.Label[Any]:
+    """A run's lost tick ranges as one text cell ("1200-1349 1500-1520"), or NULL if none."""
+    gap = RunGap.__table__
+    cell = sa.cast(gap.c.first_tick, sa.Text) + "-" + sa.cast(gap.c.last_tick, sa.Text)
+    ranges = (
+        sa.select(cell.label("cell"))
+        .where(gap.c.run_id == Run.id, gap.c.kind == "lost")
+        .order_by(gap.c.first_tick)
+        .correlate(Run)
+        .subquery()
+    )
+    return (
+        sa.select(sa.func.aggregate_strings(ranges.c.cell, " "))
+        .scalar_subquery()
+        .label("missing_ticks")
     )
 
 
@@ -500,6 +524,7 @@ def _convert_run(row: sa.RowMapping) -> tuple[Any, ...]:
     for name in ("started_at", "finished_at", "created_at"):
         out[name] = _iso(out[name])
     out["simulated"] = _bool01(out["simulated"])
+    out["data_complete"] = _bool01(out["data_complete"])
     return tuple(out.values())
 
 
@@ -652,6 +677,7 @@ def iter_json(rows: Iterable[Mapping[str, Any]]) -> Iterator[bytes]:
 _INT_COLUMNS = frozenset(
     {
         "run_id", "trial_id", "participant_id", "n_objects", "seed", "simulated", "index",
+        "data_complete",
         "items_delivered", "tick", "trial_index", "input_active", "over_table", "auto_success",
         "coded_success",
     }
@@ -660,7 +686,7 @@ _TEXT_COLUMNS = frozenset(
     {
         "participant", "condition", "status", "started_at", "finished_at", "created_at",
         "object", "grasp", "failure_reason", "inferred_grasp", "auto_failure_reason",
-        "coded_failure_reason", "note", "code_version", "provenance",
+        "coded_failure_reason", "note", "code_version", "provenance", "missing_ticks",
     }
 )  # fmt: skip
 

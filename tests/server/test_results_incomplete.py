@@ -3,11 +3,13 @@ results, with the reason, instead of counting metrics computed from part of the 
 
 from __future__ import annotations
 
+import io
 import json
 from collections.abc import Iterator
 from pathlib import Path
 
 import jsonschema
+import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
@@ -68,6 +70,8 @@ def test_a_run_that_lost_ticks_is_left_out_of_the_results_with_the_reason(
         assert run is not None
         run.data_complete = False
         session.add(models.RunGap(run_id=lossy, kind="lost", first_tick=1200, last_tick=1349))
+        session.add(models.RunGap(run_id=lossy, kind="lost", first_tick=50, last_tick=60))
+        session.add(models.RunGap(run_id=lossy, kind="restart", first_tick=900, last_tick=None))
         condition = run.condition
     resp = client.get(f"/api/studies/{study_id}/results", headers=AUTH)
     assert resp.status_code == 200, resp.text
@@ -81,9 +85,30 @@ def test_a_run_that_lost_ticks_is_left_out_of_the_results_with_the_reason(
             "run": lossy,
             "participant": "P02",
             "condition": condition,
-            "missing_ticks": [[1200, 1349]],
+            "missing_ticks": [[50, 60], [1200, 1349]],
         }
     ]
     (partial,) = results["partial"]
     assert partial["participant"] == "P02" and partial["missing"] == [condition]
     assert f"run {lossy} ({condition}) lost ticks to a storage fault" in partial["reason"]
+
+    # The exports say so too: whoever analyses them sees which run is incomplete, and where.
+    rows = client.get(f"/api/studies/{study_id}/export/runs.json", headers=AUTH).json()
+    by_id = {r["run_id"]: r for r in rows}
+    assert by_id[lossy]["data_complete"] == 0
+    assert by_id[lossy]["missing_ticks"] == "50-60 1200-1349"
+    others = [r for r in rows if r["run_id"] != lossy]
+    assert len(others) == 5
+    assert all(r["data_complete"] == 1 and r["missing_ticks"] is None for r in others)
+    csv_text = client.get(f"/api/studies/{study_id}/export/runs.csv", headers=AUTH).text
+    header, *lines = csv_text.splitlines()
+    columns = header.split(",")
+    (lossy_line,) = [ln for ln in lines if ln.split(",")[0] == str(lossy)]
+    cells = dict(zip(columns, lossy_line.split(","), strict=False))
+    assert cells["data_complete"] == "0" and cells["missing_ticks"] == "50-60 1200-1349"
+    parquet = client.get(f"/api/studies/{study_id}/export/runs.parquet", headers=AUTH)
+    table = pq.read_table(io.BytesIO(parquet.content))
+    complete = dict(
+        zip(table["run_id"].to_pylist(), table["data_complete"].to_pylist(), strict=True)
+    )
+    assert complete[lossy] == 0 and sum(complete.values()) == 5

@@ -26,7 +26,9 @@ def _results(session: DbSession, study_id: int) -> dict[str, Any]:
             "run": run.id,
             "participant": run.participant.code,
             "condition": run.condition,
-            "missing_ticks": [[g.first_tick, g.last_tick] for g in run.gaps if g.kind == "lost"],
+            "missing_ticks": sorted(
+                [g.first_tick, g.last_tick] for g in run.gaps if g.kind == "lost"
+            ),
         }
         for run in crud.study_incomplete_runs(session, study_id=study_id)
     ]
