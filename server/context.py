@@ -25,7 +25,7 @@ from riso_control.station import Station
 from server.config import Settings
 from server.db.engine import make_engine, make_session_factory, upgrade_to_head, writing_engine
 from server.db.sample_writer import SampleWriter
-from server.db.spool import FileSpool, SpoolReplayer
+from server.db.spool import FileSpool, SpoolReplayer, database_fingerprint
 from server.loop.control_loop import ControlLoop
 from server.loop.recording import DbWorker
 from server.security import AdminToken, OpenLinks, resolve_admin_token
@@ -259,7 +259,14 @@ def _build_locked(
 ) -> ServerContext:
     upgrade_to_head(engine)
     sessions = make_session_factory(engine)
-    spool = FileSpool(settings.resolved_spool_dir())
+    spool = FileSpool(settings.resolved_spool_dir(), database=database_fingerprint(engine.url))
+    foreign = spool.foreign_files()
+    if foreign:
+        log.warning(
+            "the spool directory %s holds %d file(s) of another database; they are left alone",
+            spool.directory,
+            len(foreign),
+        )
     writer = SampleWriter(engine, spool=spool)
     replayer = SpoolReplayer(spool, writer, engine)
     db = DbWorker(make_session_factory(writing_engine(engine)))

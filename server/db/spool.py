@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -46,11 +47,29 @@ def _decode(line: str) -> SampleRow:
     return SampleRow(**data)
 
 
-class FileSpool:
-    """Appends spilled batches to ``directory/spool-<time>.jsonl`` (one file per outage)."""
+def database_fingerprint(url: str | sa.URL) -> str:
+    """A short name of the database a spool file's rows belong to (its URL without the
+    password, hashed: the file name must not carry the host or the path)."""
+    rendered = sa.make_url(url).set(password=None).render_as_string(hide_password=False)
+    return hashlib.sha256(rendered.encode("utf-8")).hexdigest()[:16]
 
-    def __init__(self, directory: Path) -> None:
+
+class FileSpool:
+    """Appends spilled batches to ``directory/spool-<database>-<time>.jsonl`` (one file per
+    outage).
+
+    Args:
+        directory: The spool directory (it may be shared with other servers by mistake).
+        database: The fingerprint of the database the rows are for (``database_fingerprint``).
+            A spool directory shared by servers of two databases (a pilot's and the study's)
+            must not hand one's samples to the other, whose runs have the same ids: each
+            replays only its own files, and the files of no database (written before
+            fingerprints, or by tests) by anyone.
+    """
+
+    def __init__(self, directory: Path, *, database: str = "") -> None:
         self.directory = directory
+        self.database = database
         # 0700: spooled samples are participant data. A directory that cannot be made now (a
         # missing or read-only mount) is tried again at the first spill.
         try:
@@ -73,7 +92,8 @@ class FileSpool:
             new_file = self._current is None
             if self._current is None:
                 self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
-                self._current = self.directory / f"spool-{time.time_ns()}.jsonl"
+                owner = f"{self.database}-" if self.database else ""
+                self._current = self.directory / f"spool-{owner}{time.time_ns()}.jsonl"
             path = self._current
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
             try:
@@ -108,12 +128,21 @@ class FileSpool:
             self._current = None
 
     def files(self) -> list[Path]:
+        """This database's spool files (and those of none), but the one being written."""
         with self._lock:
             current = self._current
-        return sorted(p for p in self.directory.glob("spool-*.jsonl") if p != current)
+        return [p for p in self.pending_files() if p != current]
 
     def pending_files(self) -> list[Path]:
-        return sorted(self.directory.glob("spool-*.jsonl"))
+        return sorted(p for p in self.directory.glob("spool-*.jsonl") if self._owns(p))
+
+    def foreign_files(self) -> list[Path]:
+        """Spool files of another database, left alone (a second server's, sharing the dir)."""
+        return sorted(p for p in self.directory.glob("spool-*.jsonl") if not self._owns(p))
+
+    def _owns(self, path: Path) -> bool:
+        owner, _, _ = path.stem.removeprefix("spool-").rpartition("-")
+        return owner in ("", self.database)
 
 
 def read_spool(path: Path) -> Iterator[SampleRow]:

@@ -268,3 +268,57 @@ class _FullSpool:
 
     def spill(self, rows: Any) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_spool_directory_shared_by_two_databases_replays_each_its_own(tmp_path: Path) -> None:
+    """A pilot's server and the study's, set up with one RISO_SPOOL_DIR by mistake: run 1 of
+    one database must never receive the spooled samples of run 1 of the other."""
+    import sqlalchemy as sa
+    from sqlalchemy.orm import Session
+
+    from server.db import models
+    from server.db.engine import make_engine, upgrade_to_head
+    from server.db.sample_writer import SampleWriter
+    from server.db.spool import FileSpool, SpoolReplayer, database_fingerprint
+    from tests.server.helpers import add_study_tree, sample_row
+
+    shared = tmp_path / "spool"
+    engines = {}
+    for name in ("study", "pilot"):
+        engine = make_engine(f"sqlite:///{tmp_path / name / 'db.sqlite3'}")
+        upgrade_to_head(engine)
+        with Session(engine) as session:
+            assert add_study_tree(session).runs[0].id == 1  # the same run id in both
+            session.commit()
+        engines[name] = engine
+    study_spool = FileSpool(shared, database=database_fingerprint(engines["study"].url))
+    study_spool.spill([sample_row(1, tick) for tick in range(200)])
+    study_spool.close_file()
+    pilot_spool = FileSpool(shared, database=database_fingerprint(engines["pilot"].url))
+    assert pilot_spool.pending_files() == [] and len(pilot_spool.foreign_files()) == 1
+
+    def replay(name: str, spool: FileSpool) -> int:
+        writer = SampleWriter(engines[name])
+        replayer = SpoolReplayer(spool, writer, engines[name], interval_s=3600.0)
+        try:
+            return replayer.replay_once()
+        finally:
+            replayer.stop()
+            writer.close()
+
+    def stored(name: str) -> int:
+        with engines[name].connect() as connection:
+            count = connection.execute(
+                sa.select(sa.func.count()).where(models.Sample.run_id == 1)
+            ).scalar()
+        return int(count or 0)
+
+    try:
+        assert replay("pilot", pilot_spool) == 0
+        assert stored("pilot") == 0
+        assert replay("study", study_spool) == 200
+        assert stored("study") == 200
+        assert list(shared.glob("spool-*.jsonl")) == []
+    finally:
+        for engine in engines.values():
+            engine.dispose()
