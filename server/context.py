@@ -197,6 +197,22 @@ class ServerContext:
                     session.add(
                         models.Event(run_id=run_id, kind="interrupted", data={"reason": reason})
                     )
+                    # Ticks the writer could keep nowhere are known only to this process: on
+                    # record now, or the resumed run would number on past them, unmarked.
+                    lost = self.writer.lost_ranges(run_id)
+                    for first, last in lost:
+                        session.add(
+                            models.RunGap(
+                                run_id=run_id,
+                                kind="lost",
+                                first_tick=first,
+                                last_tick=last,
+                                reason="samples could be stored neither in the database nor "
+                                "in the spool",
+                            )
+                        )
+                    if lost:
+                        run.data_complete = False
             log.warning("run %d interrupted (%s); start it again to resume", run_id, reason)
         except sa.exc.SQLAlchemyError:
             # The next start of this station marks it (it is still "running" on record).

@@ -139,7 +139,14 @@ def _start(ctx: ServerContext, session: Session, run: models.Run) -> None:
             sa.func.max(models.Sample.started_unix_s),
         ).where(models.Sample.run_id == run_id)
     ).one()
-    first_tick = int(next_tick or 0)
+    # Ticks on record as lost (a storage fault before the stop) are numbered too: the resumed
+    # run goes on after them, so that the hole shows where it is.
+    last_lost = session.scalar(
+        sa.select(sa.func.max(models.RunGap.last_tick)).where(
+            models.RunGap.run_id == run_id, models.RunGap.kind == "lost"
+        )
+    )
+    first_tick = max(int(next_tick or 0), 0 if last_lost is None else int(last_lost) + 1)
     if run.status == "interrupted" and first_tick > 0:
         # The downtime between the last stored tick and now is no time on task (t_s carries on
         # one period later), but it is on record as such: the export and the run show the gap.

@@ -713,6 +713,46 @@ def test_a_simulated_run_cut_off_by_a_crash_is_aborted_not_resumable(tmp_path: P
         ctx.close()
 
 
+def test_ticks_lost_before_a_stop_stay_on_record_and_the_resumed_run_numbers_past_them(
+    tmp_path: Path,
+) -> None:
+    """The writer alone knows the ticks it could keep nowhere; a stop before Finish must put
+    them on record, or the resumed run would number on from the last stored tick and the
+    loss would leave no trace (the run would look complete)."""
+    settings = Settings(database_url=None, data_dir=tmp_path / "data", admin_token=ADMIN_TOKEN)
+    ctx = build_context(settings, start_loop=False)
+    try:
+        assert ctx.replayer is not None
+        ctx.replayer.stop()
+        run_id = _new_run(ctx, "lost then stopped")
+        with ctx.sessions() as session:
+            run_control.start_run(ctx, session, crud.get_run(session, run_id=run_id))
+        for tick in range(100):
+            assert ctx.writer.submit(_row(run_id, tick))
+        assert ctx.writer.flush(10.0)
+        # The storage gives way: ticks 100-149 can be kept nowhere (a closed writer drops them,
+        # and says which).
+        ctx.writer.close()
+        for tick in range(100, 150):
+            assert not ctx.writer.submit(_row(run_id, tick))
+        assert ctx.writer.lost_ranges(run_id) == [(100, 149)]
+    finally:
+        ctx.shutdown("SIGTERM")
+    ctx = build_context(settings, start_loop=False)
+    try:
+        with ctx.sessions() as session:
+            run = crud.get_run(session, run_id=run_id)
+            assert run.status == "interrupted" and run.data_complete is False
+            assert [(g.kind, g.first_tick, g.last_tick) for g in run.gaps] == [("lost", 100, 149)]
+            run_control.start_run(ctx, session, run)
+        with ctx.sessions() as session:
+            gaps = crud.get_run(session, run_id=run_id).gaps
+            assert sorted((g.kind, g.first_tick) for g in gaps) == [("lost", 100), ("restart", 150)]
+        assert ctx.loop.call(lambda: ctx.loop._active.recorder.tick_index) == 150  # type: ignore[union-attr]
+    finally:
+        ctx.close()
+
+
 def _row(run_id: int, tick: int, *, trial_index: int | None = None) -> SampleRow:
     record = replace(
         TickRecord.empty(),
