@@ -375,6 +375,15 @@ def _simulate(ctx: ServerContext, session: Session, run: models.Run) -> None:
     own_station(ctx, run, "simulate it")
     if run.status != "ready":
         raise crud.Conflict(f"run {run.id} is {run.status}; only a ready run can be simulated")
+    live = ctx.loop.active_run_id
+    if live is not None and ctx.loop.active_status == "running":
+        # A simulation runs flat out in this process, beside the control loop's thread: with a
+        # participant on the robot it would stretch the loop's periods (the probe measured
+        # periods of 233 ms, near the 250 ms input watchdog).
+        raise crud.Conflict(
+            f"run {live} is running on the robot; simulate when it is finished (a simulation "
+            "beside it would slow its control loop)"
+        )
     study = run.participant.study
     protocol = ctx.protocol(study.protocol)
     backend = ctx.make_backend(protocol, layout_from_json(run.layout))

@@ -260,3 +260,20 @@ def test_a_console_link_is_reissued_only_by_the_runs_station(
     with ctx.sessions() as session:
         stored = session.get(models.Run, run["id"])
         assert stored is not None and stored.operator_token_hash == old_hash
+
+
+def test_no_simulation_runs_beside_a_participant_on_the_robot(
+    server: tuple[TestClient, ServerContext],
+) -> None:
+    client, _ = server
+    study = _study(client)
+    live = _ready_run(client, _participant(client, study, "P01"))
+    pilot = _ready_run(client, _participant(client, study, "P02"))
+    assert client.post(f"/api/runs/{live['id']}/start", headers=AUTH).status_code == 200
+    try:
+        refused = client.post(f"/api/runs/{pilot['id']}/simulate", headers=AUTH)
+        assert refused.status_code == 409, refused.text
+        assert f"run {live['id']} is running on the robot" in refused.json()["detail"]
+        assert client.get(f"/api/runs/{pilot['id']}", headers=AUTH).json()["status"] == "ready"
+    finally:
+        client.post(f"/api/runs/{live['id']}/finish", headers=AUTH)
