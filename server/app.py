@@ -8,6 +8,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
+import sqlalchemy as sa
 import swagger_ui
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -103,6 +104,17 @@ def create_app(
     @app.exception_handler(crud.Conflict)
     async def conflict(_: Request, exc: crud.Conflict) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(sa.exc.OperationalError)
+    async def storage_unavailable(_: Request, exc: sa.exc.OperationalError) -> JSONResponse:
+        # The database is away or cannot write (a full disk, a lost connection): the request may
+        # be repeated once it is back (finishing a run, for one, is), so say that, not "500".
+        cause = str(exc.orig).splitlines()[0] if exc.orig is not None else type(exc).__name__
+        log.error("request failed on the database: %s", cause)
+        return JSONResponse(
+            {"detail": f"the database cannot take this now ({cause}); try again once it is back"},
+            status_code=503,
+        )
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

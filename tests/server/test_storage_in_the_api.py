@@ -1,5 +1,6 @@
-"""A finished run that lost ticks to a storage fault (``data_complete`` false) is left out of the
-results, with the reason, instead of counting metrics computed from part of the run."""
+"""Storage faults as the API shows them: a finished run that lost ticks (``data_complete``
+false) is left out of the results, with the reason, instead of counting metrics computed from
+part of the run; a request the database cannot take now is a 503 that says to try again."""
 
 from __future__ import annotations
 
@@ -112,3 +113,24 @@ def test_a_run_that_lost_ticks_is_left_out_of_the_results_with_the_reason(
         zip(table["run_id"].to_pylist(), table["data_complete"].to_pylist(), strict=True)
     )
     assert complete[lossy] == 0 and sum(complete.values()) == 5
+
+
+def test_a_request_the_database_cannot_take_now_is_a_503_that_says_to_try_again(
+    server: tuple[TestClient, ServerContext], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full disk or a lost database fails a request in the data layer: the answer says so
+    and that the request may be repeated, not a bare 500."""
+    import sqlalchemy as sa
+
+    client, _ = server
+
+    def full_disk(*_: object, **__: object) -> None:
+        raise sa.exc.OperationalError("INSERT", {}, Exception("database or disk is full"))
+
+    monkeypatch.setattr(crud, "create_study", full_disk)
+    resp = client.post("/api/studies", json={"name": "on a full disk"}, headers=AUTH)
+    assert resp.status_code == 503, resp.text
+    assert "database or disk is full" in resp.json()["detail"]
+    assert "try again" in resp.json()["detail"]
+    monkeypatch.undo()
+    assert client.post("/api/studies", json={"name": "later"}, headers=AUTH).status_code == 201
