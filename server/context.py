@@ -184,7 +184,9 @@ class ServerContext:
         self.db.flush(max(0.1, deadline_s - time.monotonic()))
         if run_id is not None:
             self._mark_interrupted(run_id, reason)
-        self.close()
+        # What did not drain in the budget cannot be stored now (the database away, the disk
+        # full): the writers get what is left of it, not each its own full timeout in turn.
+        self.close(timeout_s=max(0.5, deadline_s - time.monotonic()))
 
     def _mark_interrupted(self, run_id: int, reason: str) -> None:
         from server.db import models
@@ -218,7 +220,8 @@ class ServerContext:
             # The next start of this station marks it (it is still "running" on record).
             log.exception("could not mark run %d interrupted", run_id)
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stops every part; the writers wait at most ``timeout_s`` each for what is queued."""
         self.loop.stop()
         if self.rig is not None:
             self.rig.close()
@@ -227,8 +230,8 @@ class ServerContext:
             self.viewer.stop()
         if self.replayer is not None:
             self.replayer.stop()
-        self.db.close()
-        self.writer.close()
+        self.db.close(timeout_s)
+        self.writer.close(timeout_s)
         self.engine.dispose()
         if self.station_lock is not None:
             # Last: the station is free only once nothing of this server can write any more.

@@ -7,6 +7,7 @@ through the ``SampleWriter``'s bounded queue and every other write through the `
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -66,9 +67,22 @@ class DbWorker:
             return self._idle.wait_for(lambda: self._pending == 0, timeout=timeout_s)
 
     def close(self, timeout_s: float = 10.0) -> None:
-        self.flush(timeout_s)
-        self._queue.put(None)
-        self._thread.join(timeout_s)
+        """Waits at most ``timeout_s`` for the queued jobs, then stops the thread.
+
+        A job still failing then (the database away, the disk full) is given up with the ones
+        behind it, and said in the log: waiting longer would not store them either.
+        """
+        deadline_s = time.monotonic() + timeout_s
+        if not self.flush(timeout_s):
+            with self._idle:
+                pending = self._pending
+            log.error(
+                "%d trial/event write(s) could not be stored before the stop; they are lost",
+                pending,
+            )
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=max(0.0, deadline_s - time.monotonic()))
+        self._thread.join(max(0.0, deadline_s - time.monotonic()))
 
     def _run(self) -> None:
         while True:

@@ -14,6 +14,7 @@ import contextlib
 import errno
 import itertools
 import os
+import signal
 import sqlite3
 import subprocess
 import time
@@ -24,7 +25,7 @@ from typing import Any
 import pytest
 
 from server.config import SQLITE_FILE_NAME
-from tests.server.processes import _operator, new_run, serve
+from tests.server.processes import _operator, new_run, serve, stop
 from tests.server.test_crash_safety import _report, _wait_until
 
 pytestmark = pytest.mark.timeout(300)
@@ -322,3 +323,35 @@ def test_a_spool_directory_shared_by_two_databases_replays_each_its_own(tmp_path
     finally:
         for engine in engines.values():
             engine.dispose()
+
+
+def test_a_signal_while_the_data_disk_is_full_still_stops_in_seconds(
+    small_fs: Path, tmp_path: Path
+) -> None:
+    """Nothing can be written, so nothing more can be saved by waiting: the stop keeps to its
+    drain budget instead of waiting out every writer's own timeout in turn."""
+    data_dir = small_fs / "data"
+    served = serve(data_dir, {"RISO_SPOOL_DIR": str(small_fs / "spool")}, log_dir=tmp_path)
+    filler: Path | None = None
+    try:
+        run = new_run(served.api, "disk full at the stop")
+        operator = _operator(served, run["operator_token"])
+        operator.wait_for_state()
+        operator.hold([0.0, -0.5, 0.0, 0.0], 0.5)
+        filler = _fill(small_fs)
+        deadline_s = time.monotonic() + 10.0
+        while not any("LOST" in a for a in operator.state.get("alerts") or []):
+            operator.send([0.0, -0.5, 0.0, 0.0])
+            assert time.monotonic() < deadline_s, operator.state.get("alerts")
+            time.sleep(1 / 60)
+        operator.hold([0.0, -0.5, 0.0, 0.0], 1.0)
+        code, stop_s = stop(served, signal.SIGTERM)
+        operator.close()
+        _report("SIGTERM with the data disk full: exit %d after %.2f s", code, stop_s)
+        assert code == 0, served.log_path.read_text(errors="replace")
+        assert stop_s <= 10.0, served.log_path.read_text(errors="replace")
+    finally:
+        if filler is not None:
+            with contextlib.suppress(OSError):
+                filler.unlink()
+        served.stop()
