@@ -189,7 +189,7 @@ class ServerContext:
         self.close(timeout_s=max(0.5, deadline_s - time.monotonic()))
 
     def _mark_interrupted(self, run_id: int, reason: str) -> None:
-        from server.db import models
+        from server.db import crud, models
 
         try:
             with self.sessions.begin() as session:
@@ -201,20 +201,7 @@ class ServerContext:
                     )
                     # Ticks the writer could keep nowhere are known only to this process: on
                     # record now, or the resumed run would number on past them, unmarked.
-                    lost = self.writer.lost_ranges(run_id)
-                    for first, last in lost:
-                        session.add(
-                            models.RunGap(
-                                run_id=run_id,
-                                kind="lost",
-                                first_tick=first,
-                                last_tick=last,
-                                reason="samples could be stored neither in the database nor "
-                                "in the spool",
-                            )
-                        )
-                    if lost:
-                        run.data_complete = False
+                    crud.record_lost_ticks(session, run, self.writer.lost_ranges(run_id))
             log.warning("run %d interrupted (%s); start it again to resume", run_id, reason)
         except sa.exc.SQLAlchemyError:
             # The next start of this station marks it (it is still "running" on record).

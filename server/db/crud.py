@@ -224,6 +224,25 @@ def create_run(
     return run, token
 
 
+def record_lost_ticks(session: Session, run: models.Run, ranges: Sequence[tuple[int, int]]) -> None:
+    """Puts ticks that could be kept nowhere on record: a ``lost`` gap per inclusive range (one
+    already on record is not doubled), and the run incomplete."""
+    known = {(g.first_tick, g.last_tick) for g in run.gaps if g.kind == "lost"}
+    for first, last in ranges:
+        if (first, last) not in known:
+            session.add(
+                models.RunGap(
+                    run_id=run.id,
+                    kind="lost",
+                    first_tick=first,
+                    last_tick=last,
+                    reason="samples could be stored neither in the database nor in the spool",
+                )
+            )
+    if ranges:
+        run.data_complete = False
+
+
 def restarted_as(session: Session, run_id: int) -> int | None:
     """The run that replaced ``run_id`` through ``POST /runs/{id}/restart``, if any.
 
@@ -347,38 +366,33 @@ def run_success(trials: Sequence[models.Trial], n_objects: int) -> float:
     return min(len(delivered), n_objects) / max(n_objects, 1)
 
 
+def _finished_runs(study_id: int, *, complete: bool) -> sa.Select[models.Run]:
+    """A study's finished runs with all their samples stored, or (``complete=False``) those a
+    storage fault lost ticks of, in roster order."""
+    whole = (
+        models.Run.data_complete.is_not(False) if complete else models.Run.data_complete.is_(False)
+    )
+    return (
+        sa.select(models.Run)
+        .join(models.Participant)
+        .where(models.Participant.study_id == study_id, models.Run.status == "finished", whole)
+        .options(selectinload(models.Run.participant))
+        .order_by(models.Participant.position, models.Run.id)
+    )
+
+
 def study_incomplete_runs(session: Session, *, study_id: int) -> list[models.Run]:
     """Finished runs of a study whose samples are not all stored (``data_complete`` false: a
     storage fault lost ticks): the results leave them out rather than count part of a run."""
-    return list(
-        session.scalars(
-            sa.select(models.Run)
-            .join(models.Participant)
-            .where(
-                models.Participant.study_id == study_id,
-                models.Run.status == "finished",
-                models.Run.data_complete.is_(False),
-            )
-            .options(selectinload(models.Run.participant), selectinload(models.Run.gaps))
-            .order_by(models.Participant.position, models.Run.id)
-        )
-    )
+    query = _finished_runs(study_id, complete=False).options(selectinload(models.Run.gaps))
+    return list(session.scalars(query))
 
 
 def study_run_summaries(session: Session, *, study_id: int) -> list[RunSummary]:
     """Finished runs of a study with all their samples, as the analysis wants them (the
     experimenter's coding counts)."""
-    runs = session.scalars(
-        sa.select(models.Run)
-        .join(models.Participant)
-        .where(
-            models.Participant.study_id == study_id,
-            models.Run.status == "finished",
-            models.Run.data_complete.is_not(False),
-        )
-        .options(selectinload(models.Run.trials), selectinload(models.Run.participant))
-        .order_by(models.Participant.position, models.Run.id)
-    ).all()
+    query = _finished_runs(study_id, complete=True).options(selectinload(models.Run.trials))
+    runs = session.scalars(query).all()
     summaries: dict[tuple[str, str], RunSummary] = {}
     for run in runs:
         per_object: dict[str, bool] = {}

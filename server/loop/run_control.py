@@ -294,20 +294,8 @@ def _store_missing_ticks(ctx: ServerContext, session: Session, run: models.Run) 
     and the holes in the stored numbering are merged; ranges already on record are not doubled.
     """
     ranges = _merge(ctx.writer.lost_ranges(run.id) + missing_tick_ranges(session, run.id))
-    known = {(g.first_tick, g.last_tick) for g in run.gaps if g.kind == "lost"}
-    for first, last in ranges:
-        if (first, last) not in known:
-            session.add(
-                models.RunGap(
-                    run_id=run.id,
-                    kind="lost",
-                    first_tick=first,
-                    last_tick=last,
-                    reason="samples could be stored neither in the database nor in the spool",
-                )
-            )
+    crud.record_lost_ticks(session, run, ranges)
     if ranges:
-        run.data_complete = False
         log.warning("run %d is incomplete: ticks %s missing", run.id, ranges)
 
 

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import sqlalchemy as sa
+from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
 
 from server.config import Settings
@@ -66,3 +67,17 @@ def server_context(
         with admin.connect() as connection:
             connection.exec_driver_sql(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE')
         admin.dispose()
+
+
+@contextlib.contextmanager
+def served_client(
+    kind: str, data_dir: Path, *, start_loop: bool = True
+) -> Iterator[tuple[TestClient, ServerContext]]:
+    """A :func:`server_context` with its app behind a ``TestClient``; server errors come back as
+    500 responses, as a browser sees them, not as exceptions in the test."""
+    from server.app import create_app
+
+    with server_context(kind, data_dir, start_loop=start_loop) as ctx:
+        app = create_app(ctx.settings, context=ctx)
+        with TestClient(app, raise_server_exceptions=False) as client:
+            yield client, ctx

@@ -18,20 +18,17 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from server.app import create_app
 from server.context import ServerContext
 from server.db import models
-from tests.server.api_fixtures import AUTH, server_context
+from tests.server.api_fixtures import AUTH, served_client
 
 pytestmark = pytest.mark.timeout(240)
 
 
 @pytest.fixture
 def server(backend: str, tmp_path: Path) -> Iterator[tuple[TestClient, ServerContext]]:
-    with server_context(backend, tmp_path / "server") as ctx:
-        app = create_app(ctx.settings, context=ctx)
-        with TestClient(app, raise_server_exceptions=False) as client:
-            yield client, ctx
+    with served_client(backend, tmp_path / "server") as served:
+        yield served
 
 
 def _at_once(requests: list[Callable[[], httpx.Response]]) -> list[httpx.Response]:

@@ -14,10 +14,9 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from server.app import create_app
 from server.context import ServerContext
 from server.db import crud, models
-from tests.server.api_fixtures import AUTH, server_context
+from tests.server.api_fixtures import AUTH, served_client
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESULTS_SCHEMA = json.loads((REPO_ROOT / "studies" / "results.schema.json").read_text())
@@ -27,10 +26,8 @@ pytestmark = pytest.mark.timeout(120)
 
 @pytest.fixture
 def server(backend: str, tmp_path: Path) -> Iterator[tuple[TestClient, ServerContext]]:
-    with server_context(backend, tmp_path / "server", start_loop=False) as ctx:
-        app = create_app(ctx.settings, context=ctx)
-        with TestClient(app, raise_server_exceptions=False) as client:
-            yield client, ctx
+    with served_client(backend, tmp_path / "server", start_loop=False) as served:
+        yield served
 
 
 def _finished_runs(ctx: ServerContext, codes: list[str]) -> tuple[int, dict[str, list[int]]]:
