@@ -171,7 +171,7 @@ def bench_sample_writes(url: str, n_rows: int = 100_000) -> float:
         return n_rows / elapsed_s
 
 
-def _fill_samples(engine: sa.Engine, run_ids: list[int], n_rows: int) -> None:
+def fill_samples(engine: sa.Engine, run_ids: list[int], n_rows: int) -> None:
     """Bulk-inserts ``n_rows`` samples spread over ``run_ids`` (setup, not timed)."""
     vector3 = pack_f32(np.zeros(3))
     fixed: dict[str, Any] = {
@@ -263,7 +263,7 @@ def bench_export(url: str, n_rows: int = 1_000_000) -> tuple[float, float]:
                 session.add(run)
                 session.flush()
                 run_ids.append(run.id)
-        _fill_samples(engine, run_ids, n_rows)
+        fill_samples(engine, run_ids, n_rows)
         if engine.dialect.name == "postgresql":
             with engine.begin() as connection:
                 connection.exec_driver_sql("ANALYZE")

@@ -154,6 +154,24 @@ async def _poller(base_url: str, path: str, token: str, stop: asyncio.Event,
             await asyncio.sleep(max(0.0, next_s - time.monotonic()))
 
 
+async def _exporter(base_url: str, path: str, token: str, stop: asyncio.Event,
+                    counts: dict[str, int]) -> None:  # fmt: skip
+    """Downloads an export again and again, as fast as the server sends it."""
+    import httpx
+
+    async with httpx.AsyncClient(
+        base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=120.0
+    ) as client:
+        counts["connected"] = 1
+        while not stop.is_set():
+            async with client.stream("GET", path) as resp:
+                async for _ in resp.aiter_raw():
+                    if stop.is_set():
+                        break
+                else:
+                    counts["states" if resp.status_code == 200 else "other"] += 1
+
+
 async def _clients(spec: dict[str, Any]) -> None:
     """Runs the clients; talks to the parent through stdin (commands) and stdout (JSON lines)."""
     stop = asyncio.Event()
@@ -168,6 +186,12 @@ async def _clients(spec: dict[str, Any]) -> None:
         counts.append(c)
         tasks.append(asyncio.create_task(
             _poller(spec["base_url"], spec["state_path"], spec["token"], stop, c)
+        ))  # fmt: skip
+    for _ in range(spec.get("n_exporters", 0)):
+        c = {"states": 0, "other": 0, "sent": 0, "connected": 0}
+        counts.append(c)
+        tasks.append(asyncio.create_task(
+            _exporter(spec["base_url"], spec["export_path"], spec["token"], stop, c)
         ))  # fmt: skip
     while not all(c["connected"] for c in counts):
         if any(t.done() for t in tasks):
@@ -268,11 +292,13 @@ def _measure(
     }
 
 
-def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
-    """The 100 Hz loop of a served run, logging on, under two client loads.
+def bench_loop(seconds: float = 20.0, export_samples: int = 200_000) -> dict[str, Any]:
+    """The 100 Hz loop of a served run, logging on, under three client loads.
 
     First three operator WebSocket clients read states and one of them sends gamepad snapshots
-    at 60 Hz; then one operator plus ten dashboard viewers polling the run's state at 5 Hz each.
+    at 60 Hz; then one operator plus ten dashboard viewers polling the run's state at 5 Hz each;
+    then one operator while an experimenter downloads the study's samples export (another
+    participant's ``export_samples`` samples and the run's own) again and again.
 
     Args:
         seconds: Measured duration of each of the two phases.
@@ -281,7 +307,8 @@ def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
         ``loop_p99_dev_ms`` / ``loop_median_dev_ms`` (|tick start − scheduled|, ms),
         ``loop_overruns_per_min``, ``input_latency_p99_ms`` / ``input_latency_median_ms``
         (snapshot arrival → the tick that applied it, ms), ``loop_p99_dev_load_ms`` and
-        ``loop_overruns_per_min_load`` for the second load, the slowest client's state rate
+        ``loop_overruns_per_min_load`` for the second load, ``loop_p99_dev_export_ms`` and
+        ``loop_max_dev_export_ms`` for the third, the slowest client's state rate
         ``ws_state_hz_min`` and ``poll_state_hz_min``, and the raw details of each phase under
         ``phases``.
     """
@@ -289,6 +316,7 @@ def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
 
     from server.app import create_app
     from server.bench.clients import client_limits
+    from server.bench.db import fill_samples
     from server.config import Settings
     from server.context import build_context
 
@@ -332,6 +360,24 @@ def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
                         "state_path": f"/api/runs/{run['id']}/state"}  # fmt: skip
                 idle = _measure(ctx, {**spec, "n_ws": 3, "n_pollers": 0}, seconds)
                 load = _measure(ctx, {**spec, "n_ws": 1, "n_pollers": 10}, seconds)
+                other = (
+                    api.post(
+                        f"/api/studies/{study.json()['id']}/participants", json={"code": "B02"}
+                    )
+                    .raise_for_status()
+                    .json()
+                )
+                other_run = api.post(
+                    f"/api/participants/{other['id']}/runs",
+                    json={"condition": other["condition_order"][0], "seed": 2},
+                ).raise_for_status()
+                fill_samples(ctx.engine, [other_run.json()["id"]], export_samples)
+                export = _measure(
+                    ctx,
+                    {**spec, "n_ws": 1, "n_pollers": 0, "n_exporters": 1,
+                     "export_path": f"/api/studies/{study.json()['id']}/export/samples.csv"},
+                    seconds,
+                )  # fmt: skip
                 api.post(f"/api/runs/{run['id']}/finish").raise_for_status()
         finally:
             ctx.close()
@@ -352,5 +398,8 @@ def bench_loop(seconds: float = 20.0) -> dict[str, Any]:
         "input_latency_p99_load_ms": load["latency_p99_ms"],
         "ws_state_hz_min": slowest_hz(idle, slice(0, 3)),
         "poll_state_hz_min": slowest_hz(load, slice(1, None)),
-        "phases": {"idle": idle, "load": load},
+        "loop_p99_dev_export_ms": export["p99_dev_ms"],
+        "loop_max_dev_export_ms": export["max_dev_ms"],
+        "exports_completed": export["client_counts"][1]["states"],
+        "phases": {"idle": idle, "load": load, "export": export},
     }

@@ -166,6 +166,9 @@ def _loop() -> list[Figure]:
         Figure("input_latency_p99_ms", r["input_latency_p99_ms"], "ms"),
         Figure("input_latency_median_ms", r["input_latency_median_ms"], "ms"),
         Figure("loop_p99_dev_load_ms", r["loop_p99_dev_load_ms"], "ms"),
+        # During a samples export downloaded again and again (made in a child process).
+        Figure("loop_p99_dev_export_ms", r["loop_p99_dev_export_ms"], "ms"),
+        Figure("loop_max_dev_export_ms", r["loop_max_dev_export_ms"], "ms"),
     ]
 
 
@@ -195,7 +198,7 @@ GROUPS: list[tuple[str, tuple[str, ...], Callable[[], list[Figure]]]] = [
     ("export", ("export_1m_samples_s", "export_1m_samples_peak_mb"), _export),
     ("loop", ("machine_sleep_p99_dev_ms", "machine_sleep_overruns_per_min", "loop_p99_dev_ms",
               "loop_overruns_per_min", "input_latency_p99_ms", "input_latency_median_ms",
-              "loop_p99_dev_load_ms"), _loop),
+              "loop_p99_dev_load_ms", "loop_p99_dev_export_ms", "loop_max_dev_export_ms"), _loop),
     ("console", ("console_input_hz", "console_draw_hz"), _console),
     ("viewer", ("viser_fps", "loop_p99_dev_viewer_ms", "loop_p99_dev_viewer_idle_ms",
                 "viewer_fps_proxied"), _viewer),

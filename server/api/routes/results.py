@@ -9,7 +9,7 @@ from fastapi.responses import StreamingResponse
 
 from server.api.deps import Admin, Ctx, DbSession
 from server.db import crud
-from server.db.export import export_csv, export_json, export_parquet
+from server.db.export_process import export_in_child
 from studies.analysis import RunSummary, analyze
 from studies.figures import figure_svg
 
@@ -101,9 +101,9 @@ def export(
     """Streamed export (constant memory) with the columns of CONTRACTS.md §6, as CSV, JSON
     or Parquet (for pandas and R)."""
     crud.get_study(session, study_id=study_id)
-    # The export reads on its own connection for as long as the client downloads.
-    writer = {"csv": export_csv, "json": export_json, "parquet": export_parquet}[fmt]
-    body = writer(ctx.engine, study_id=study_id, kind=kind)
+    # A child process reads on its own connection for as long as the client downloads, so
+    # that the formatting never holds the control loop's interpreter (export_process).
+    body = export_in_child(ctx.engine, study_id=study_id, kind=kind, fmt=fmt)
     media = {
         "csv": "text/csv",
         "json": "application/json",
