@@ -525,7 +525,17 @@ def _convert_run(row: sa.RowMapping) -> tuple[Any, ...]:
         out[name] = _iso(out[name])
     out["simulated"] = _bool01(out["simulated"])
     out["data_complete"] = _bool01(out["data_complete"])
+    out["missing_ticks"] = _ranges_in_order(out["missing_ticks"])
     return tuple(out.values())
+
+
+def _ranges_in_order(cell: str | None) -> str | None:
+    """The ranges of a ``missing_ticks`` cell by first tick. SQL does not promise that an
+    aggregate reads its ordered subquery in order (SQLite's does in practice, PostgreSQL's
+    string_agg only with its own ORDER BY), so the order is made here."""
+    if not cell:
+        return cell
+    return " ".join(sorted(cell.split(" "), key=lambda r: int(r.split("-", 1)[0])))
 
 
 def _convert_trial(row: sa.RowMapping) -> tuple[Any, ...]:

@@ -265,3 +265,13 @@ def test_the_export_and_its_benchmark_child_load_no_compiler() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_missing_tick_ranges_are_written_by_first_tick_whatever_order_sql_gave() -> None:
+    """An aggregate need not read its subquery in order; the cell is ordered in Python, by number
+    (a text sort would put 1200 before 900)."""
+    from server.db.export import _ranges_in_order
+
+    assert _ranges_in_order("1500-1520 1200-1349 900-950") == "900-950 1200-1349 1500-1520"
+    assert _ranges_in_order("7-7") == "7-7"
+    assert _ranges_in_order(None) is None
