@@ -48,6 +48,11 @@ class StationLock:
     def release(self) -> None:
         if self.pg_connection is not None:
             with contextlib.suppress(Exception):
+                # Closed for real, not handed back to the engine's pool: the session lock lives
+                # as long as its database connection, and a pooled one would keep the station
+                # held for as long as this process lives.
+                self.pg_connection.invalidate()
+            with contextlib.suppress(Exception):
                 self.pg_connection.close()
             self.pg_connection = None
         for fd in self.fds:

@@ -18,7 +18,9 @@ import pytest
 import sqlalchemy as sa
 
 from server.config import SQLITE_FILE_NAME
+from server.context import build_context
 from server.db.engine import make_engine
+from tests.server.api_fixtures import server_context
 from tests.server.conftest import POSTGRES_URL, PostgresSchemas, _postgres_unreachable_reason
 from tests.server.processes import _operator, new_run, pg_url, serve, stop, try_serve
 from tests.server.test_crash_safety import _report
@@ -187,3 +189,15 @@ def test_start_up_refuses_a_bad_station_name(tmp_path: Path) -> None:
     assert refused.returncode != 0
     assert "RISO_STATION" in refused.output
     assert not (tmp_path / "d" / SQLITE_FILE_NAME).exists(), "a refused server touched data"
+
+
+def test_a_closed_server_frees_its_station_at_once_for_the_same_process(
+    backend: str, tmp_path: Path
+) -> None:
+    """close() releases the station for real: on PostgreSQL the advisory lock's connection is
+    closed, not handed back to the engine's pool, where it held the station for as long as the
+    process lived (a second context in the same process was refused)."""
+    with server_context(backend, tmp_path / "server", start_loop=False) as ctx:
+        ctx.close()
+        again = build_context(ctx.settings, start_loop=False)
+        again.close()
