@@ -24,6 +24,7 @@ from riso_control.sim.world import Simulator
 from riso_control.station import Station
 from server.config import Settings
 from server.db.engine import make_engine, make_session_factory, upgrade_to_head, writing_engine
+from server.db.lost_ticks import LostRanges, LostTicksFile
 from server.db.sample_writer import SampleWriter
 from server.db.spool import FileSpool, SpoolReplayer, database_fingerprint
 from server.loop.control_loop import ControlLoop
@@ -265,7 +266,8 @@ def _build_locked(
 ) -> ServerContext:
     upgrade_to_head(engine)
     sessions = make_session_factory(engine)
-    spool = FileSpool(settings.resolved_spool_dir(), database=database_fingerprint(engine.url))
+    fingerprint = database_fingerprint(engine.url)
+    spool = FileSpool(settings.resolved_spool_dir(), database=fingerprint)
     foreign = spool.foreign_files()
     if foreign:
         log.warning(
@@ -273,7 +275,11 @@ def _build_locked(
             spool.directory,
             len(foreign),
         )
-    writer = SampleWriter(engine, spool=spool)
+    # Ticks a previous server of this station lost and could not put on record (it crashed):
+    # its file holds them.
+    lost_file = LostTicksFile(settings.data_dir / f"lost-ticks-{fingerprint}.json")
+    earlier_losses = lost_file.load()
+    writer = SampleWriter(engine, spool=spool, lost_file=lost_file, lost=earlier_losses)
     replayer = SpoolReplayer(spool, writer, engine)
     db = DbWorker(make_session_factory(writing_engine(engine)))
     admin = resolve_admin_token(env_token=settings.admin_token, data_dir=settings.data_dir)
@@ -299,10 +305,38 @@ def _build_locked(
         replayer.replay_once()
     except Exception:
         log.exception("could not replay the spool at start-up; its thread retries")
+    _record_earlier_losses(ctx, earlier_losses)
     _mark_interrupted_runs(ctx)
     if start_loop:
         loop.start()
     return ctx
+
+
+def _record_earlier_losses(ctx: ServerContext, lost: LostRanges) -> None:
+    """Puts a previous server's lost ticks on record (lost gaps, the runs incomplete), before
+    the crashed runs are marked interrupted, so that a resumed run numbers its ticks on after
+    them. If the database cannot take them now, the writer keeps carrying them: the run's
+    Finish or the next stop records them."""
+    from server.db import crud, models
+
+    if not lost:
+        return
+    try:
+        with ctx.sessions.begin() as session:
+            for run_id, ranges in lost.items():
+                run = session.get(models.Run, run_id)
+                if run is None:
+                    log.warning("lost ticks of run %s, which is not in this database", run_id)
+                    continue
+                crud.record_lost_ticks(session, run, ranges)
+    except sa.exc.SQLAlchemyError:
+        log.exception("could not put a previous server's lost ticks on record now")
+        return
+    log.warning(
+        "put on record the ticks a previous server lost: %s",
+        "; ".join(f"run {r}: " + " ".join(f"{a}-{b}" for a, b in v) for r, v in lost.items()),
+    )
+    ctx.writer.forget_lost(list(lost))
 
 
 def _mark_interrupted_runs(ctx: ServerContext) -> None:

@@ -32,6 +32,7 @@ import sqlalchemy as sa
 from riso_control import kinematics
 from riso_control.controller import GRASP_NAMES, Mode, TickRecord
 from riso_control.input_mapping import GamepadSnapshot
+from server.db.lost_ticks import LostRanges, LostTicksFile
 from server.db.models import Sample
 from server.db.packing import pack_f32, unpack_f32
 
@@ -316,6 +317,11 @@ class SampleWriter:
         spill_after_s: With a spool, how long a batch keeps failing before it is spilled. Once
             one batch has been spilled the database is known to be away, and every later batch
             that fails is spilled at once, until a batch is written again.
+        lost_file: Where the lost ranges are kept as well, so that a crash does not take them
+            (``server.db.lost_ticks``); rewritten by a thread of its own whenever they change,
+            since the writer's thread may be the one stuck.
+        lost: Ranges a previous server lost and has not put on record yet (the file's content
+            at start-up): reported by :meth:`lost_ranges` as if lost here.
 
     Raises:
         ValueError: For a database other than SQLite or PostgreSQL, or bad sizes.
@@ -332,6 +338,8 @@ class SampleWriter:
         retry_max_s: float = 2.0,
         spool: SampleSpool | None = None,
         spill_after_s: float = 0.5,
+        lost_file: LostTicksFile | None = None,
+        lost: LostRanges | None = None,
     ) -> None:
         if max_queue_rows < 1 or batch_rows < 1:
             raise ValueError("max_queue_rows and batch_rows must be at least 1")
@@ -367,7 +375,15 @@ class SampleWriter:
         self._in_outage = False
         # Ticks that could be kept nowhere (dropped at submit, or lost when the spool failed
         # too), per run, as merged inclusive ranges [first, last]: the run is then incomplete.
-        self._lost: dict[int, list[list[int]]] = {}
+        self._lost: dict[int, list[list[int]]] = {
+            run_id: [[first, last] for first, last in ranges]
+            for run_id, ranges in (lost or {}).items()
+        }
+        self._lost_file = lost_file
+        self._lost_changed = threading.Event()
+        self._lost_saved = threading.Event()
+        self._lost_saved.set()
+        self._keeper_stop = False
         self._spool_failed = False
         self._failing = False
         #: What the operator must be told about storage right now (read by the loop each tick
@@ -377,6 +393,12 @@ class SampleWriter:
         self._abandon = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sample-writer", daemon=True)
         self._thread.start()
+        self._lost_keeper: threading.Thread | None = None
+        if lost_file is not None:
+            self._lost_keeper = threading.Thread(
+                target=self._keep_lost_file, name="lost-ticks", daemon=True
+            )
+            self._lost_keeper.start()
 
     # -- control loop side -------------------------------------------------------------------
 
@@ -463,6 +485,14 @@ class SampleWriter:
         if self._thread.is_alive():
             self._abandon.set()
             self._thread.join(self._retry_max_s + 1.0)
+        if self._lost_keeper is not None:
+            # The last ranges on disk before the process ends (a stop while the database is
+            # down cannot put them on record; the next start will).
+            self._lost_saved.wait(max(0.1, deadline_s - time.monotonic()))
+            with self._lock:
+                self._keeper_stop = True
+                self._lost_changed.set()
+            self._lost_keeper.join(1.0)
         with self._lock:
             return self._durable >= self._submitted and self._lost_count == 0
 
@@ -474,6 +504,55 @@ class SampleWriter:
         else:
             ranges.append([first, last])
             ranges.sort()
+        self._lost_saved.clear()
+        self._lost_changed.set()
+
+    def forget_lost(self, run_ids: Sequence[int]) -> None:
+        """Drops runs' ranges that are now on record in the database (a previous server's,
+        recorded at start-up), so that the file stops carrying them."""
+        with self._lock:
+            for run_id in run_ids:
+                self._lost.pop(run_id, None)
+            self._lost_saved.clear()
+            self._lost_changed.set()
+
+    def _keep_lost_file(self) -> None:
+        """The lost-ticks thread: rewrites the file after each change, retrying each second
+        while it cannot (the disk it is on may be full too)."""
+        assert self._lost_file is not None
+        failing = False
+        while True:
+            self._lost_changed.wait()
+            with self._lock:
+                self._lost_changed.clear()
+                stop = self._keeper_stop
+                if self._lost_saved.is_set():
+                    if stop:
+                        return
+                    continue
+                snapshot = {run_id: [(a, b) for a, b in r] for run_id, r in self._lost.items()}
+            try:
+                self._lost_file.save(snapshot)
+            except OSError as exc:
+                if not failing:
+                    logger.error(
+                        "the lost-ticks file %s cannot be written (%s): a crash now would take "
+                        "the account of the lost samples with it",
+                        self._lost_file.path,
+                        exc,
+                    )
+                failing = True
+                if stop:
+                    return
+                self._lost_changed.set()
+                time.sleep(1.0)
+                continue
+            if failing:
+                logger.warning("the lost-ticks file %s is written again", self._lost_file.path)
+            failing = False
+            with self._lock:
+                if not self._lost_changed.is_set():
+                    self._lost_saved.set()
 
     def lost_ranges(self, run_id: int) -> list[tuple[int, int]]:
         """The run's ticks that could be kept nowhere, as sorted inclusive (first, last) ranges."""
