@@ -18,10 +18,9 @@ from fastapi.testclient import TestClient
 from server.context import ServerContext
 from server.db.export import export_csv, export_json, export_parquet
 from server.db.export_process import EXPORT_NICENESS, ExportFailed, export_in_child
-from server.db.models import Sample
-from server.db.sample_writer import SAMPLE_COLUMNS
 from tests.server.api_fixtures import AUTH, served_client
-from tests.server.helpers import add_study_tree, add_trial, sample_row
+from tests.server.helpers import add_study_tree, add_trial
+from tests.server.test_export import _insert_samples
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -45,16 +44,10 @@ def _study(ctx: ServerContext, n_samples: int = 40) -> int:
         first.status = "finished"
         first.success, first.grasp_time_s = 0.5, 21.25
         add_trial(session, first, 0, object="Egg", auto_success=True, duration_s=20.5)
-        for run_id, n in ((first.id, n_samples), (second.id, 5)):
-            rows = [sample_row(run_id, tick) for tick in range(n)]
-            session.execute(
-                sa.insert(Sample),
-                [{name: getattr(row, name) for name in SAMPLE_COLUMNS} for row in rows],
-            )
+        _insert_samples(session, first.id, n_samples)
+        _insert_samples(session, second.id, 5)
         other = add_study_tree(session, name="other", codes=("X01",))
-        session.execute(sa.insert(Sample), [
-            {name: getattr(sample_row(other.runs[0].id, 0), name) for name in SAMPLE_COLUMNS}
-        ])  # fmt: skip
+        _insert_samples(session, other.runs[0].id, 1)
         session.commit()
         return int(tree.study.id)
 

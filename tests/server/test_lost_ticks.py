@@ -12,12 +12,13 @@ import pytest
 import sqlalchemy as sa
 
 from server.context import build_context
-from server.db import crud, models
+from server.db import models
 from server.db.lost_ticks import LostTicksFile
 from server.db.sample_writer import SampleWriter
 from server.db.spool import database_fingerprint
 from tests.server.api_fixtures import server_context
 from tests.server.helpers import sample_row
+from tests.server.test_crash_safety import _new_run
 from tests.server.test_sample_writer import _writer_statements_held
 
 pytestmark = pytest.mark.timeout(120)
@@ -90,18 +91,7 @@ def test_a_start_after_a_crash_puts_the_files_ranges_on_record(
     interrupted; a resumed run would number its ticks on after them."""
     data_dir = tmp_path / "server"
     with server_context(backend, data_dir, start_loop=False) as ctx:
-        protocol = ctx.protocol("riso-2023")
-        with ctx.sessions.begin() as session:
-            study = crud.create_study(session, name="crash", protocol=protocol)
-            participant = crud.create_participant(
-                session, study=study, code="P01", protocol=protocol
-            )
-            run, _ = crud.create_run(
-                session, participant=participant, condition=participant.condition_order[0],
-                protocol=protocol, seed=1, station=ctx.station,
-            )  # fmt: skip
-            run.status = "running"
-            run_id = run.id
+        run_id = _new_run(ctx, "crash")
         path = data_dir / f"lost-ticks-{database_fingerprint(ctx.engine.url)}.json"
         # The crash: the server ends without its stop (its run still 'running'), and its file
         # holds the ranges its writer lost, as the writer wrote them.
