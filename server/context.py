@@ -6,6 +6,7 @@ around their own engine and clock.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import secrets
 import threading
@@ -30,7 +31,7 @@ from server.db.spool import FileSpool, SpoolReplayer, database_fingerprint
 from server.loop.control_loop import ControlLoop
 from server.loop.recording import DbWorker
 from server.security import AdminToken, OpenLinks, resolve_admin_token
-from server.station_lock import StationLock, hold_station
+from server.station_lock import StationLock, hold_if_unserved, hold_station
 from studies.protocol import Protocol, load_protocol
 
 if TYPE_CHECKING:
@@ -340,20 +341,33 @@ def _record_earlier_losses(ctx: ServerContext, lost: LostRanges) -> None:
 
 
 def _mark_interrupted_runs(ctx: ServerContext) -> None:
-    """A run of this station still 'running' at start-up was cut off by a crash: mark it
-    interrupted. Other stations' runs are theirs (they may be running right now)."""
+    """A run still 'running' at start-up whose station no server serves was cut off by a crash:
+    mark it interrupted. This station's own such runs always; another station's only while no
+    server serves that station (it may be running right now). Without the second, a station
+    that crashed and came back under another name (RISO_STATION changed, or the default name's
+    backend) left its run 'running' for ever, and its participant blocked."""
     from server.db import models
 
-    with ctx.sessions.begin() as session:
+    # The other stations' locks are released after the commit (ExitStack outside the session).
+    with contextlib.ExitStack() as held, ctx.sessions.begin() as session:
         # Runs from before stations existed belong to whichever station starts first on them
         # (such a database had one server).
         session.execute(
             sa.update(models.Run).where(models.Run.station == "").values(station=ctx.station)
         )
+        stations = session.scalars(
+            sa.select(models.Run.station).where(models.Run.status == "running").distinct()
+        ).all()
+        orphaned = [
+            s for s in sorted(stations) if s != ctx.station and hold_if_unserved(session, s, held)
+        ]
         stale = session.scalars(
-            sa.select(models.Run).where(
-                models.Run.status == "running", models.Run.station == ctx.station
+            sa.select(models.Run)
+            .where(
+                models.Run.status == "running",
+                models.Run.station.in_([ctx.station, *orphaned]),
             )
+            .order_by(models.Run.id)
         ).all()
         for run in stale:
             # A simulation cut off is not resumed (its operator and the robot's live loop would
@@ -374,8 +388,19 @@ def _mark_interrupted_runs(ctx: ServerContext) -> None:
                     trial.duration_s = end_t_s - trial.started_t_s
                     trial.auto_success = False
                     trial.auto_failure_reason = "interrupted"
-            session.add(models.Event(run_id=run.id, kind=run.status, data={"reason": "restart"}))
-            log.warning("run %d was running when the server stopped: marked %s", run.id, run.status)
+            if run.station == ctx.station:
+                data: dict[str, str] = {"reason": "restart"}
+                log.warning(
+                    "run %d was running when the server stopped: marked %s", run.id, run.status
+                )
+            else:
+                data = {"reason": "station_not_served", "noticed_by": ctx.station}
+                log.warning(
+                    "run %d of station %r was running, and no server serves that station: "
+                    "marked %s. Resume it on a server of station %r, or restart it here",
+                    run.id, run.station, run.status, run.station,
+                )  # fmt: skip
+            session.add(models.Event(run_id=run.id, kind=run.status, data=data))
 
 
 def new_operator_token() -> str:

@@ -1,10 +1,17 @@
-"""One process per station: an exclusive lock on the data directory and, on PostgreSQL, a session
-advisory lock keyed by the station's name.
+"""One process per station: exclusive locks on the data directory and the spool directory, and a
+lock keyed by the station's name in its database (on PostgreSQL a session advisory lock; on
+SQLite a lock file beside the database file).
 
-Both are taken before the server touches any data (no migration, no token file, no "mark the
-runs interrupted"), so a second ``riso serve`` for a station that is already served refuses to
-start and changes nothing. Both are released by the operating system or the database when the
-holder dies, even by ``kill -9``: a crashed station can be started again at once.
+All are taken before the server touches any data (no migration, no token file, no "mark the
+runs interrupted"), so a second ``riso serve`` for a station that is already served, or for a
+directory another server uses, refuses to start and changes nothing. All are released by the
+operating system or the database when the holder dies, even by ``kill -9``: a crashed station can
+be started again at once.
+
+The station's lock in the database also tells whether *another* station is served right now
+(:func:`hold_if_unserved`): a run left ``running`` by a station that no server serves any more
+(it crashed, and came back under another name) can then be marked interrupted by whoever
+starts next, instead of staying ``running`` for ever.
 """
 
 from __future__ import annotations
@@ -16,14 +23,19 @@ import logging
 import os
 import socket
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
 import sqlalchemy as sa
+from sqlalchemy.orm import Session
 
 log = logging.getLogger(__name__)
 
 LOCK_FILE_NAME = "station.lock"
+#: In the spool directory, wherever it is (inside the data directory or not): two servers must
+#: never spill into, and replay from, one directory.
+SPOOL_LOCK_FILE_NAME = "spool.lock"
 
 
 class StationBusy(RuntimeError):
@@ -36,7 +48,8 @@ class StationLock:
 
     Attributes:
         station: The station's name.
-        fds: Open lock files (data directory, and the spool directory when elsewhere).
+        fds: Open lock files (data directory, spool directory, and on SQLite the station's file
+            beside the database).
         pg_connection: The PostgreSQL connection that owns the advisory lock (a session lock
             lives as long as its connection), or ``None`` on SQLite.
     """
@@ -83,14 +96,67 @@ def _describe(raw: str) -> str:
         return "another process (no holder recorded)"
 
 
-def lock_directory(directory: Path, station: str) -> int:
-    """Takes the exclusive lock on ``directory/station.lock``; returns its descriptor.
+def lock_directory(
+    directory: Path, station: str, *, name: str = LOCK_FILE_NAME, role: str = "data"
+) -> int:
+    """Takes the exclusive lock on ``directory/name``; returns its descriptor.
+
+    Args:
+        role: What the directory is to this server, for the refusal's message: ``"data"`` or
+            ``"spool"``.
 
     Raises:
         StationBusy: When another process holds it, naming that process.
     """
     private_dir(directory)
-    path = directory / LOCK_FILE_NAME
+    path = directory / name
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        os.close(fd)
+        hint = (
+            "give this one its own RISO_DATA_DIR (and RISO_STATION)"
+            if role == "data"
+            else "give this one its own RISO_SPOOL_DIR"
+        )
+        raise StationBusy(
+            f"{directory} is in use as a {role} directory by {_describe(holder)}; stop that "
+            f"server first, or {hint}"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, _holder_text(station).encode(), 0)
+    return fd
+
+
+def sqlite_station_file(database: Path, station: str) -> Path:
+    """The lock file of ``station`` on the SQLite database file ``database``.
+
+    Beside the database, not in the data directory: two servers given one database file (an
+    explicit ``RISO_DATABASE_URL``) and two data directories still meet here.
+    """
+    return database.parent / f"{database.name}.stations" / f"{station}.lock"
+
+
+def _sqlite_database(engine: sa.Engine) -> Path | None:
+    """The file of a SQLite engine's database, or ``None`` (not SQLite, or in memory)."""
+    if engine.dialect.name != "sqlite":
+        return None
+    database = engine.url.database
+    if not database or database == ":memory:" or database.startswith("file:"):
+        return None
+    return Path(database).expanduser().resolve()
+
+
+def lock_sqlite_station(database: Path, station: str) -> int:
+    """Takes the lock of ``station`` on a SQLite database file; returns its descriptor.
+
+    Raises:
+        StationBusy: When another process serves the station on that database, naming it.
+    """
+    path = sqlite_station_file(database, station)
+    private_dir(path.parent)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -98,8 +164,8 @@ def lock_directory(directory: Path, station: str) -> int:
         holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
         os.close(fd)
         raise StationBusy(
-            f"{directory} is in use by {_describe(holder)}; stop that server first, or give this "
-            "one its own RISO_DATA_DIR (and RISO_STATION)"
+            f"station {station!r} is already served on {database} by {_describe(holder)}; stop "
+            "it first, or name this server's station with RISO_STATION"
         ) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, _holder_text(station).encode(), 0)
@@ -172,9 +238,10 @@ def hold_station(
     Args:
         station: The station's name.
         data_dir: The data directory (created 0700 if missing).
-        spool_dir: The spool directory; locked too when it is not inside ``data_dir``.
-        engine: The PostgreSQL engine, or ``None`` for SQLite (the data directory's lock then
-            covers the database file).
+        spool_dir: The spool directory (created 0700 if missing); its own lock file, so that it
+            is one server's even when it lies inside another server's data directory.
+        engine: The database's engine: on PostgreSQL the station's advisory lock, on a SQLite
+            file the station's lock file beside it. ``None``: the directories only.
 
     Raises:
         StationBusy: Naming the process that holds the station.
@@ -182,12 +249,45 @@ def hold_station(
     lock = StationLock(station, [])
     try:
         lock.fds.append(lock_directory(data_dir, station))
-        if not spool_dir.is_relative_to(data_dir):
-            lock.fds.append(lock_directory(spool_dir, station))
-        if engine is not None and engine.dialect.name == "postgresql":
-            lock.pg_connection = lock_postgres_station(engine, station)
+        lock.fds.append(lock_directory(spool_dir, station, name=SPOOL_LOCK_FILE_NAME, role="spool"))
+        if engine is not None:
+            database = _sqlite_database(engine)
+            if database is not None:
+                lock.fds.append(lock_sqlite_station(database, station))
+            elif engine.dialect.name == "postgresql":
+                lock.pg_connection = lock_postgres_station(engine, station)
     except BaseException:
         lock.release()
         raise
     log.info("holding station %r (data dir %s)", station, data_dir)
     return lock
+
+
+_TRY_XACT_SQL = (
+    "SELECT pg_try_advisory_xact_lock(hashtextextended(current_database() || '/' || "
+    "coalesce(current_schema(), '') || '/riso-station/' || :station, 0))"
+)
+
+
+def hold_if_unserved(session: Session, station: str, held: ExitStack) -> bool:
+    """Whether no server serves ``station`` on the session's database right now; if none does,
+    none can start for it until the session's transaction ends and ``held`` is closed.
+
+    PostgreSQL: the station's advisory lock, taken for the transaction (released at its commit
+    or rollback). SQLite: the station's lock file beside the database, released when ``held``
+    closes; close it after the transaction. A server of the station that starts meanwhile is
+    refused, naming this process, and can be started again a moment later.
+    """
+    bind = session.get_bind()
+    engine = bind if isinstance(bind, sa.Engine) else bind.engine
+    if engine.dialect.name == "postgresql":
+        return bool(session.execute(sa.text(_TRY_XACT_SQL), {"station": station}).scalar_one())
+    database = _sqlite_database(engine)
+    if database is None:
+        return False
+    try:
+        fd = lock_sqlite_station(database, station)
+    except StationBusy:
+        return False
+    held.callback(os.close, fd)
+    return True

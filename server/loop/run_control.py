@@ -7,6 +7,7 @@ The simulated path builds the same ``Station`` the loop would, drives it with th
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Iterator
@@ -23,6 +24,7 @@ from server.context import ServerContext, layout_from_json
 from server.db import crud, models
 from server.db.models import utcnow
 from server.loop.recording import RunRecorder, run_metrics_from_samples
+from server.station_lock import hold_if_unserved
 from studies import runner as studies_runner
 from studies.runner import participant_skill
 
@@ -330,22 +332,38 @@ def _restart(ctx: ServerContext, session: Session, run: models.Run) -> tuple[mod
         raise crud.Conflict(
             f"run {run.id} is {run.status}; only an interrupted or aborted run restarts"
         )
-    own_station(ctx, run, "restart it")
-    replaced_by = crud.restarted_as(session, run.id)
-    if replaced_by is not None:
-        raise crud.Conflict(f"run {run.id} was already restarted as run {replaced_by}")
-    protocol = ctx.protocol(run.participant.study.protocol)
-    new_run, token = crud.create_run(
-        session,
-        participant=run.participant,
-        condition=run.condition,
-        protocol=protocol,
-        seed=None,
-        station=ctx.station,
-        replacing=run,
-    )
-    session.add(models.Event(run_id=run.id, kind="restarted", data={"new_run": new_run.id}))
-    session.commit()
+    # The station's lock is held until the commit (and the file lock until `held` closes).
+    with contextlib.ExitStack() as held:
+        foreign = run.station not in ("", ctx.station)
+        if foreign and hold_if_unserved(session, run.station, held):
+            # No server serves the run's station (it crashed and came back under another name,
+            # or is gone): a fresh run on this station takes over. The old run stays the old
+            # station's; nothing of it is recorded into here.
+            log.warning(
+                "run %d of station %r, which no server serves, restarted on station %r",
+                run.id, run.station, ctx.station,
+            )  # fmt: skip
+        else:
+            foreign = False
+            own_station(ctx, run, "restart it")
+        replaced_by = crud.restarted_as(session, run.id)
+        if replaced_by is not None:
+            raise crud.Conflict(f"run {run.id} was already restarted as run {replaced_by}")
+        protocol = ctx.protocol(run.participant.study.protocol)
+        new_run, token = crud.create_run(
+            session,
+            participant=run.participant,
+            condition=run.condition,
+            protocol=protocol,
+            seed=None,
+            station=ctx.station,
+            replacing=run,
+        )
+        data: dict[str, object] = {"new_run": new_run.id}
+        if foreign:
+            data["on_station"] = ctx.station
+        session.add(models.Event(run_id=run.id, kind="restarted", data=data))
+        session.commit()
     return new_run, token
 
 

@@ -7,6 +7,9 @@ plain SQLAlchemy Core, not through the server.
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
 import threading
 import time
 from collections.abc import Iterator
@@ -19,11 +22,14 @@ import sqlalchemy as sa
 
 from server.config import SQLITE_FILE_NAME
 from server.context import build_context
+from server.db import crud, models
 from server.db.engine import make_engine
+from server.loop import run_control
+from server.station_lock import StationBusy, hold_if_unserved, hold_station
 from tests.server.api_fixtures import server_context
 from tests.server.conftest import POSTGRES_URL, PostgresSchemas, _postgres_unreachable_reason
 from tests.server.processes import _operator, new_run, pg_url, serve, stop, try_serve
-from tests.server.test_crash_safety import _report
+from tests.server.test_crash_safety import _new_run, _report
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -201,3 +207,120 @@ def test_a_closed_server_frees_its_station_at_once_for_the_same_process(
         ctx.close()
         again = build_context(ctx.settings, start_loop=False)
         again.close()
+
+
+def _other_station(ctx: Any, station: str, data_dir: Path) -> Any:
+    """A second server context on ``ctx``'s database: another station, its own data dir."""
+    settings = ctx.settings.model_copy(
+        update={
+            "station": station,
+            "data_dir": data_dir,
+            "database_url": ctx.settings.resolved_database_url(),
+        }
+    )
+    return build_context(settings, start_loop=False)
+
+
+def test_a_crashed_station_that_came_back_under_another_name_strands_no_run(
+    backend: str, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Station rig-old crashed mid-run (its run left 'running'); the rig came back as rig-new
+    (RISO_STATION changed, or the default name's backend). rig-new's start marks the orphan
+    interrupted, because no server serves rig-old, and restarts it as a run of its own; the
+    running run of a station that is served (the first context's) is left alone, and is not
+    rig-new's to restart."""
+    with server_context(backend, tmp_path / "live", start_loop=False) as live:
+        orphan_id = _new_run(live, "renamed")
+        served_id = _new_run(live, "served")
+        with live.sessions.begin() as session:
+            orphan = session.get_one(models.Run, orphan_id)
+            orphan.station, orphan.status = "rig-old", "running"
+            session.add(
+                models.Trial(
+                    run_id=orphan_id, index=0, object="dice", grasp="pad_1", started_t_s=1.0
+                )
+            )
+            served = session.get_one(models.Run, served_id)
+            served.station, served.status = live.station, "running"
+        with caplog.at_level(logging.WARNING, logger="server.context"):
+            new = _other_station(live, "rig-new", tmp_path / "new")
+        try:
+            with new.sessions() as session:
+                orphan = session.get_one(models.Run, orphan_id)
+                assert orphan.status == "interrupted" and orphan.station == "rig-old"
+                assert [t.auto_failure_reason for t in orphan.trials] == ["interrupted"]
+                events = [
+                    (e.kind, e.data)
+                    for e in session.scalars(
+                        sa.select(models.Event).where(models.Event.run_id == orphan_id)
+                    )
+                ]
+                assert events == [
+                    ("interrupted", {"reason": "station_not_served", "noticed_by": "rig-new"})
+                ]
+                assert session.get_one(models.Run, served_id).status == "running"
+            assert any("no server serves that station" in r.getMessage() for r in caplog.records)
+
+            with new.sessions() as session:
+                fresh, _token = run_control.restart_run(
+                    new, session, session.get_one(models.Run, orphan_id)
+                )
+                assert fresh.station == "rig-new" and fresh.status == "ready"
+            # The served station's run, once interrupted, is its own station's to restart.
+            with live.sessions.begin() as session:
+                session.get_one(models.Run, served_id).status = "interrupted"
+            with new.sessions() as session, pytest.raises(crud.Conflict, match=live.station):
+                run_control.restart_run(new, session, session.get_one(models.Run, served_id))
+        finally:
+            new.close()
+
+
+def test_a_station_being_checked_cannot_start_meanwhile(backend: str, tmp_path: Path) -> None:
+    """While a start-up holds another station as unserved (its transaction), a server of that
+    station is refused; once it is done, the station starts."""
+    with server_context(backend, tmp_path / "live", start_loop=False) as live:
+        with contextlib.ExitStack() as held, live.sessions.begin() as session:
+            assert hold_if_unserved(session, "rig-2", held)
+            assert not hold_if_unserved(session, live.station, held)
+            # Another process's view: a new connection, as a starting server would make.
+            with pytest.raises(StationBusy):
+                _other_station(live, "rig-2", tmp_path / "rig-2")
+        _other_station(live, "rig-2", tmp_path / "rig-2").close()
+
+
+def test_one_spool_directory_is_one_servers(tmp_path: Path) -> None:
+    """A's spool inside B's data directory, where B spools by default: whichever starts second
+    is refused, naming the first (two replayers on one spool would replay each other's
+    samples)."""
+    shared = tmp_path / "b" / "spool"
+    a = hold_station("rig-a", data_dir=tmp_path / "a", spool_dir=shared, engine=None)
+    try:
+        with pytest.raises(StationBusy, match="spool directory") as refused:
+            hold_station("rig-b", data_dir=tmp_path / "b", spool_dir=shared, engine=None)
+        assert f"pid {os.getpid()}" in str(refused.value) and "RISO_SPOOL_DIR" in str(refused.value)
+        # The refusal released what it had taken: B's data directory is free.
+        hold_station(
+            "rig-b", data_dir=tmp_path / "b", spool_dir=tmp_path / "b2", engine=None
+        ).release()
+    finally:
+        a.release()
+
+
+def test_one_sqlite_file_serves_a_station_once(tmp_path: Path) -> None:
+    """Two servers given one SQLite file and one station name, each with its own data
+    directory: the second is refused (the data directories' locks alone let both start)."""
+    engine = make_engine(f"sqlite:///{tmp_path / 'shared' / SQLITE_FILE_NAME}")
+    first = hold_station(
+        "rig-1", data_dir=tmp_path / "a", spool_dir=tmp_path / "a" / "s", engine=engine
+    )
+    try:
+        with pytest.raises(StationBusy, match="already served"):
+            hold_station(
+                "rig-1", data_dir=tmp_path / "b", spool_dir=tmp_path / "b" / "s", engine=engine
+            )
+        hold_station(
+            "rig-2", data_dir=tmp_path / "b", spool_dir=tmp_path / "b" / "s", engine=engine
+        ).release()
+    finally:
+        first.release()
+        engine.dispose()
