@@ -17,7 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 SQLITE_FILE_NAME = "riso.sqlite3"
 #: A station name: what a lab would write on the rig's label (it keys the station's locks).
-_STATION_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+STATION_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
 class Settings(BaseSettings):
@@ -83,7 +83,7 @@ class Settings(BaseSettings):
     def _valid_station(cls, value: str | None) -> str | None:
         if not value:
             return None
-        if not _STATION_NAME.match(value):
+        if not STATION_NAME.match(value):
             raise ValueError(
                 "RISO_STATION must be 1-64 letters, digits, '.', '_' or '-', starting with a "
                 f"letter or digit; got {value!r}"

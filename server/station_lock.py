@@ -30,6 +30,8 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from server.config import STATION_NAME
+
 log = logging.getLogger(__name__)
 
 LOCK_FILE_NAME = "station.lock"
@@ -283,7 +285,8 @@ def hold_if_unserved(session: Session, station: str, held: ExitStack) -> bool:
     if engine.dialect.name == "postgresql":
         return bool(session.execute(sa.text(_TRY_XACT_SQL), {"station": station}).scalar_one())
     database = _sqlite_database(engine)
-    if database is None:
+    if database is None or not STATION_NAME.match(station):
+        # A name no server can have (written straight into the database) is no file name.
         return False
     try:
         fd = lock_sqlite_station(database, station)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import sqlalchemy as sa
+from sqlalchemy.orm import Session
 
 from server.config import SQLITE_FILE_NAME
 from server.context import build_context
@@ -323,4 +324,18 @@ def test_one_sqlite_file_serves_a_station_once(tmp_path: Path) -> None:
         ).release()
     finally:
         first.release()
+        engine.dispose()
+
+
+def test_a_station_name_no_server_can_have_is_never_probed_as_a_file(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'db' / SQLITE_FILE_NAME}")
+    try:
+        with contextlib.ExitStack() as held, Session(engine) as session:
+            assert not hold_if_unserved(session, "../../escape", held)
+            assert hold_if_unserved(session, "rig-9", held)
+        assert not (tmp_path / "escape.lock").exists()
+        assert [p.name for p in (tmp_path / "db" / f"{SQLITE_FILE_NAME}.stations").iterdir()] == [
+            "rig-9.lock"
+        ]
+    finally:
         engine.dispose()
