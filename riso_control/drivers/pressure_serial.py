@@ -200,7 +200,12 @@ class SerialPressureRegulator(PressureRegulator):
 
             def open_serial(port: str, baud: int) -> SerialPort:
                 # write_timeout bounds a write to a wedged USB device so it never stalls the loop.
-                s: SerialPort = serial.Serial(port, baud, timeout=0, write_timeout=0.05)
+                # exclusive (an flock on the port): a second server started on this rig by
+                # mistake, under another station name, must not fight this one over the pads'
+                # pressure (a carried object would drop); its open fails instead.
+                s: SerialPort = serial.Serial(
+                    port, baud, timeout=0, write_timeout=0.05, exclusive=True
+                )
                 return s
 
             self._open_port = open_serial

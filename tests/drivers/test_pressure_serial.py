@@ -161,3 +161,23 @@ def test_missing_port_is_a_clear_error(tmp_path: Path) -> None:
         reg.connect()
     with pytest.raises(DeviceNotConnected):
         reg.set_pressure_psi(0.0)
+
+
+def test_a_second_driver_on_the_same_port_is_refused_and_the_first_keeps_it(
+    emulator: FirmwareEmulator,
+) -> None:
+    """A second server started on this rig by mistake (another station name, so no station
+    lock stops it) must not command the pads too: its open fails, the first goes on."""
+    with SerialPressureRegulator(emulator.port, CAL) as first:
+        assert emulator.wait_for_frames(1)
+        second = SerialPressureRegulator(emulator.port, CAL)
+        with pytest.raises(DeviceError, match=r"cannot open .*lock"):
+            second.connect()
+        assert not second.connected
+        time.sleep(first.min_interval_s)
+        first.set_pressure_psi(-9.5)
+        assert emulator.wait_for_frames(2)
+        assert emulator.last_volts == pytest.approx(1.5, abs=0.005)
+    # Closed, the port is free again.
+    with SerialPressureRegulator(emulator.port, CAL) as again:
+        assert again.connected
