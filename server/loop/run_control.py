@@ -334,17 +334,13 @@ def _restart(ctx: ServerContext, session: Session, run: models.Run) -> tuple[mod
         )
     # The station's lock is held until the commit (and the file lock until `held` closes).
     with contextlib.ExitStack() as held:
-        foreign = run.station not in ("", ctx.station)
-        if foreign and hold_if_unserved(session, run.station, held):
-            # No server serves the run's station (it crashed and came back under another name,
-            # or is gone): a fresh run on this station takes over. The old run stays the old
-            # station's; nothing of it is recorded into here.
-            log.warning(
-                "run %d of station %r, which no server serves, restarted on station %r",
-                run.id, run.station, ctx.station,
-            )  # fmt: skip
-        else:
-            foreign = False
+        # No server serves the run's station (it crashed and came back under another name, or
+        # is gone): a fresh run on this station takes over. The old run stays the old
+        # station's; nothing of it is recorded into here.
+        foreign = run.station not in ("", ctx.station) and hold_if_unserved(
+            session, run.station, held
+        )
+        if not foreign:
             own_station(ctx, run, "restart it")
         replaced_by = crud.restarted_as(session, run.id)
         if replaced_by is not None:
@@ -364,6 +360,11 @@ def _restart(ctx: ServerContext, session: Session, run: models.Run) -> tuple[mod
             data["on_station"] = ctx.station
         session.add(models.Event(run_id=run.id, kind="restarted", data=data))
         session.commit()
+    if foreign:
+        log.warning(
+            "run %d of station %r, which no server serves, restarted on station %r as run %d",
+            run.id, run.station, ctx.station, new_run.id,
+        )  # fmt: skip
     return new_run, token
 
 
