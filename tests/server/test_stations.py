@@ -339,3 +339,14 @@ def test_a_station_name_no_server_can_have_is_never_probed_as_a_file(tmp_path: P
         ]
     finally:
         engine.dispose()
+
+
+def test_a_spool_directory_that_cannot_be_made_is_refused_plainly(tmp_path: Path) -> None:
+    """RISO_SPOOL_DIR under a file (as a mistyped mount point can be): the server says so and
+    exits 2 before it touches any data, not with a traceback, and not running without a spool."""
+    (tmp_path / "not-a-dir").write_text("")
+    refused = try_serve(tmp_path / "d", {"RISO_SPOOL_DIR": str(tmp_path / "not-a-dir" / "spool")})
+    assert refused.returncode == 2, refused.output
+    assert "Not a directory" in refused.output and "not-a-dir" in refused.output, refused.output
+    assert "Traceback" not in refused.output
+    assert not (tmp_path / "d" / SQLITE_FILE_NAME).exists(), "a refused server touched data"
