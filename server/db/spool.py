@@ -70,8 +70,10 @@ class FileSpool:
     def __init__(self, directory: Path, *, database: str = "") -> None:
         self.directory = directory
         self.database = database
-        # 0700: spooled samples are participant data. A directory that cannot be made now (a
-        # missing or read-only mount) is tried again at the first spill.
+        # 0700: spooled samples are participant data. A server locks its spool directory before
+        # it gets here (server.station_lock), so it does not start without one; a spool made
+        # without the lock (tests, tools) whose directory cannot be made now is tried again at
+        # the first spill.
         try:
             self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         except OSError as exc:
