@@ -23,6 +23,7 @@ import logging
 import os
 import socket
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,6 +99,25 @@ def _describe(raw: str) -> str:
         return "another process (no holder recorded)"
 
 
+def _lock_file(path: Path, station: str, refusal: Callable[[str], str]) -> int:
+    """Takes the exclusive lock on ``path`` (made 0600 if missing) and writes this process into
+    it as the holder; returns its descriptor.
+
+    Raises:
+        StationBusy: ``refusal(<the holder, described>)`` when another process holds it.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        os.close(fd)
+        raise StationBusy(refusal(_describe(holder))) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, _holder_text(station).encode(), 0)
+    return fd
+
+
 def lock_directory(
     directory: Path, station: str, *, name: str = LOCK_FILE_NAME, role: str = "data"
 ) -> int:
@@ -111,25 +131,19 @@ def lock_directory(
         StationBusy: When another process holds it, naming that process.
     """
     private_dir(directory)
-    path = directory / name
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
-        os.close(fd)
-        hint = (
-            "give this one its own RISO_DATA_DIR (and RISO_STATION)"
-            if role == "data"
-            else "give this one its own RISO_SPOOL_DIR"
-        )
-        raise StationBusy(
-            f"{directory} is in use as a {role} directory by {_describe(holder)}; stop that "
+    hint = (
+        "give this one its own RISO_DATA_DIR (and RISO_STATION)"
+        if role == "data"
+        else "give this one its own RISO_SPOOL_DIR"
+    )
+    return _lock_file(
+        directory / name,
+        station,
+        lambda holder: (
+            f"{directory} is in use as a {role} directory by {holder}; stop that "
             f"server first, or {hint}"
-        ) from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, _holder_text(station).encode(), 0)
-    return fd
+        ),
+    )
 
 
 def sqlite_station_file(database: Path, station: str) -> Path:
@@ -159,27 +173,25 @@ def lock_sqlite_station(database: Path, station: str) -> int:
     """
     path = sqlite_station_file(database, station)
     private_dir(path.parent)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
-        os.close(fd)
-        raise StationBusy(
-            f"station {station!r} is already served on {database} by {_describe(holder)}; stop "
-            "it first, or name this server's station with RISO_STATION"
-        ) from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, _holder_text(station).encode(), 0)
-    return fd
+    return _lock_file(
+        path,
+        station,
+        lambda holder: (
+            f"station {station!r} is already served on {database} by {holder}; "
+            "stop it first, or name this server's station with RISO_STATION"
+        ),
+    )
 
 
 # The key mixes in the database and the schema: two deployments in two schemas of one database
 # (as the tests run) are two different labs, whatever their stations are called.
-_KEY_SQL = (
-    "SELECT hashtextextended(current_database() || '/' || coalesce(current_schema(), '') "
+_KEY = (
+    "hashtextextended(current_database() || '/' || coalesce(current_schema(), '') "
     "|| '/riso-station/' || %(station)s, 0)"
 )
+_KEY_SQL = f"SELECT {_KEY}"
+# A transaction's lock on the same key: whether another station is served (hold_if_unserved).
+_TRY_XACT_SQL = f"SELECT pg_try_advisory_xact_lock({_KEY})"
 _HOLDER_SQL = (
     "SELECT a.pid, a.application_name, host(a.client_addr), a.backend_start "
     "FROM pg_locks l JOIN pg_stat_activity a ON a.pid = l.pid "
@@ -265,12 +277,6 @@ def hold_station(
     return lock
 
 
-_TRY_XACT_SQL = (
-    "SELECT pg_try_advisory_xact_lock(hashtextextended(current_database() || '/' || "
-    "coalesce(current_schema(), '') || '/riso-station/' || :station, 0))"
-)
-
-
 def hold_if_unserved(session: Session, station: str, held: ExitStack) -> bool:
     """Whether no server serves ``station`` on the session's database right now; if none does,
     none can start for it until the session's transaction ends and ``held`` is closed.
@@ -283,7 +289,8 @@ def hold_if_unserved(session: Session, station: str, held: ExitStack) -> bool:
     bind = session.get_bind()
     engine = bind if isinstance(bind, sa.Engine) else bind.engine
     if engine.dialect.name == "postgresql":
-        return bool(session.execute(sa.text(_TRY_XACT_SQL), {"station": station}).scalar_one())
+        got = session.connection().exec_driver_sql(_TRY_XACT_SQL, {"station": station})
+        return bool(got.scalar_one())
     database = _sqlite_database(engine)
     if database is None or not STATION_NAME.match(station):
         # A name no server can have (written straight into the database) is no file name.
