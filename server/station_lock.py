@@ -27,6 +27,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -118,24 +119,24 @@ def _lock_file(path: Path, station: str, refusal: Callable[[str], str]) -> int:
     return fd
 
 
-def lock_directory(
-    directory: Path, station: str, *, name: str = LOCK_FILE_NAME, role: str = "data"
-) -> int:
-    """Takes the exclusive lock on ``directory/name``; returns its descriptor.
+# Per role of a directory: its lock file's name, and what to do instead when it is taken.
+_DIRECTORY_LOCKS: dict[str, tuple[str, str]] = {
+    "data": (LOCK_FILE_NAME, "give this one its own RISO_DATA_DIR (and RISO_STATION)"),
+    "spool": (SPOOL_LOCK_FILE_NAME, "give this one its own RISO_SPOOL_DIR"),
+}
 
-    Args:
-        role: What the directory is to this server, for the refusal's message: ``"data"`` or
-            ``"spool"``.
+
+def lock_directory(
+    directory: Path, station: str, *, role: Literal["data", "spool"] = "data"
+) -> int:
+    """Takes the exclusive lock of ``directory`` in its role to this server (``station.lock``
+    in a data directory, ``spool.lock`` in a spool directory); returns its descriptor.
 
     Raises:
         StationBusy: When another process holds it, naming that process.
     """
     private_dir(directory)
-    hint = (
-        "give this one its own RISO_DATA_DIR (and RISO_STATION)"
-        if role == "data"
-        else "give this one its own RISO_SPOOL_DIR"
-    )
+    name, hint = _DIRECTORY_LOCKS[role]
     return _lock_file(
         directory / name,
         station,
@@ -263,7 +264,7 @@ def hold_station(
     lock = StationLock(station, [])
     try:
         lock.fds.append(lock_directory(data_dir, station))
-        lock.fds.append(lock_directory(spool_dir, station, name=SPOOL_LOCK_FILE_NAME, role="spool"))
+        lock.fds.append(lock_directory(spool_dir, station, role="spool"))
         if engine is not None:
             database = _sqlite_database(engine)
             if database is not None:
