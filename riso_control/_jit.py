@@ -37,3 +37,17 @@ def kernel(signature: str) -> Callable[[F], F]:
         return cast(F, njit(signature, cache=True, nogil=True, error_model="numpy")(fn))
 
     return compile_
+
+
+def entry_point(dispatcher: F) -> F:
+    """The compiled code of a kernel's one signature, called without numba's dispatcher.
+
+    The dispatcher types every argument on every call to choose an overload: about 0.3–0.5 µs
+    of a 1–4 µs call on the 2-core machine. The entry point runs the same machine code (the
+    same results, bit for bit) but checks only that each array argument is an ndarray: a
+    float32 or integer array, or one of other dimensions, is read as the signature's type, which
+    gives wrong numbers or reads past the array. Use it only on arrays the caller made itself
+    (never on what a device or a request delivered), where the signature's types are certain.
+    """
+    (compiled,) = cast(Any, dispatcher).overloads.values()
+    return cast(F, compiled.entry_point)

@@ -18,7 +18,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from riso_control._jit import kernel
+from riso_control._jit import entry_point, kernel
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -220,10 +220,12 @@ def step_belief_unchecked(
     :func:`relax_belief`; ``None`` when the posterior is not finite (the caller keeps its belief).
 
     The same arithmetic as those functions, in one compiled call: each call into a kernel costs
-    more than the maths on 15 × 3 hypotheses. No checks: the controller validates its
+    more than the maths on 15 × 3 hypotheses. No checks, not even of the arrays' types (the
+    kernel's entry point, :func:`riso_control._jit.entry_point`): every array must be float64
+    of the shapes above, as the controller's own are. The controller validates its
     ``forget_rate`` and ``floor`` when it takes its objects.
     """
-    out, ok = _step_belief(
+    out, ok = _step_belief_entry(
         belief, targets, grasp_pos, a_h, float(dt_s), float(beta), prior, forget_rate, floor
     )
     return out if ok else None
@@ -281,14 +283,15 @@ def assist_action(
 def assist_unchecked(
     b: FloatArray, tgt: FloatArray, pos: FloatArray, mode: AssistMode = "mean"
 ) -> FloatArray:
-    """``assist_action`` without its input checks, for the controller's hot path."""
+    """``assist_action`` without its input checks, for the controller's hot path: float64
+    arrays of its shapes only (the kernel's entry point checks not even their types)."""
     if mode == "argmax":
         o, g = np.unravel_index(int(np.argmax(b)), b.shape)
         best: FloatArray = tgt[o, g] - pos[g]
         return best
     if mode != "mean":
         raise ValueError(f"unknown assistance mode {mode!r}")
-    return _assist_mean(b, tgt, pos)
+    return _assist_mean_entry(b, tgt, pos)
 
 
 @kernel("f8[::1](f8[:, :], f8[:, :, :], f8[:, :])")
@@ -301,6 +304,11 @@ def _assist_mean(b: FloatArray, tgt: FloatArray, pos: FloatArray) -> FloatArray:
             for k in range(3):
                 out[k] += w * (tgt[o, g, k] - pos[g, k])
     return out
+
+
+# Without the dispatcher's typing, for the hot path's own arrays (see entry_point).
+_step_belief_entry = entry_point(_step_belief)
+_assist_mean_entry = entry_point(_assist_mean)
 
 
 def blend(a_h: npt.ArrayLike, a_r: npt.ArrayLike, alpha: float) -> FloatArray:

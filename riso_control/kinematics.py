@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from riso_control._jit import kernel
+from riso_control._jit import entry_point, kernel
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -217,6 +217,10 @@ def _pose_jacobian_grasps(
     return tcp, jac, _grasp_frames(tcp, width_m, lateral_m, below_m, count)
 
 
+# Without the dispatcher's typing, for the simulator's own joint array (see entry_point).
+_pose_jacobian_grasps_entry = entry_point(_pose_jacobian_grasps)
+
+
 @kernel("f8[::1](f8[:, :], f8[:, :])")
 def rotation_error(r_now: FloatArray, r_goal: FloatArray) -> FloatArray:  # pragma: no cover
     """Small-angle orientation error [rad] about base axes that turns ``r_now`` toward ``r_goal``.
@@ -268,8 +272,10 @@ def tcp_pose_jacobian_grasps(
     """The TCP pose (4, 4), its Jacobian (6, 7) and the grasp frames' positions (1 + n, 3) for a
     (7,) float64 array the caller vouches for: :func:`tcp_frames`,
     :func:`tcp_jacobian_from_frames` and :func:`grasp_frame_positions` in one compiled call (the
-    simulator's hot path), with the same arithmetic."""
-    return _pose_jacobian_grasps(
+    simulator's hot path, on its own joint array), with the same arithmetic. Nothing checks
+    ``q``, not even its type (the kernel's entry point): another dtype or length gives wrong
+    numbers."""
+    return _pose_jacobian_grasps_entry(
         q, _LINK_TEMPLATE, _FLANGE_TO_TCP, float(width_m), pads.lateral_m, pads.below_tips_m,
         pads.count,
     )  # fmt: skip

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from riso_control import kinematics as kin
+from riso_control._jit import entry_point
 
 FloatArray = npt.NDArray[np.float64]
 FAST = settings(max_examples=60, deadline=None)
@@ -249,6 +250,25 @@ def test_the_fused_pose_jacobian_and_grasp_frames_are_the_separate_calls_bit_for
     assert np.array_equal(tcp, tcp_alone)
     assert np.array_equal(jac, kin.tcp_jacobian_from_frames(frames, tcp_alone))
     assert np.array_equal(grasps, kin.grasp_frame_positions(tcp_alone, width))
+
+
+@FAST
+@given(joint_configs(), st.floats(0.0, 0.08))
+def test_a_kernels_entry_point_runs_the_dispatchers_code_bit_for_bit(
+    q: FloatArray, width: float
+) -> None:
+    """The hot path's call without numba's dispatcher (riso_control._jit.entry_point)."""
+    pads = kin.PadGeometry()
+    args = (q, kin._LINK_TEMPLATE, kin._FLANGE_TO_TCP, width, pads.lateral_m, pads.below_tips_m)
+    by_dispatcher = kin._pose_jacobian_grasps(*args, pads.count)
+    by_entry = entry_point(kin._pose_jacobian_grasps)(*args, pads.count)
+    assert len(by_entry) == 3
+    for a, b in zip(by_entry, by_dispatcher, strict=True):
+        assert a.dtype == np.float64 and a.flags.c_contiguous
+        assert np.array_equal(a, b)
+    # The dispatcher is the checked door: an array of another type is refused there.
+    with pytest.raises(TypeError):
+        kin._pose_jacobian_grasps(q.astype(np.float32), *args[1:], pads.count)
 
 
 @FAST
