@@ -512,8 +512,10 @@ class Controller:
         has_objects = self.belief.size > 0
         if active and has_objects:
             # The posterior after a_H held for one period, then the drift back to the prior; a
-            # posterior that is not finite is refused and the belief kept.
-            stepped = intent.step_belief_unchecked(
+            # posterior that is not finite is refused and the belief kept. (intent's
+            # step_belief_unchecked, called without its Python frame: every array here is the
+            # controller's own float64.)
+            stepped, stepped_finite = intent.step_belief_entry(
                 self.belief,
                 self._targets,
                 grasp_pos,
@@ -524,7 +526,7 @@ class Controller:
                 cfg.forget_rate,
                 cfg.belief_floor,
             )
-            if stepped is not None:
+            if stepped_finite:
                 self.belief = stepped
         holding = state.grasped or self.pressure_setpoint_psi < cfg.grip_threshold_psi
         force_up = float(state.wrench_ext[2])
@@ -690,9 +692,13 @@ class Controller:
         """Eq. 8 toward the belief-weighted targets, as a velocity [m/s] capped at the robot's
         top speed (and optionally at a multiple of the operator's current speed)."""
         cfg = self.config
-        displacement = intent.assist_unchecked(
-            self.belief, self._targets, grasp_pos, cfg.assist_mode
-        )
+        if cfg.assist_mode == "mean":
+            # assist_unchecked's "mean", called without its Python frame (as the belief step).
+            displacement = intent.assist_mean_entry(self.belief, self._targets, grasp_pos)
+        else:
+            displacement = intent.assist_unchecked(
+                self.belief, self._targets, grasp_pos, cfg.assist_mode
+            )
         cap = cfg.assist_max_speed_mps
         if cfg.assist_speed_match is not None:
             h: list[float] = a_h.tolist()

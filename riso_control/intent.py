@@ -225,7 +225,7 @@ def step_belief_unchecked(
     of the shapes above, as the controller's own are. The controller validates its
     ``forget_rate`` and ``floor`` when it takes its objects.
     """
-    out, ok = _step_belief_entry(
+    out, ok = step_belief_entry(
         belief, targets, grasp_pos, a_h, float(dt_s), float(beta), prior, forget_rate, floor
     )
     return out if ok else None
@@ -291,7 +291,7 @@ def assist_unchecked(
         return best
     if mode != "mean":
         raise ValueError(f"unknown assistance mode {mode!r}")
-    return _assist_mean_entry(b, tgt, pos)
+    return assist_mean_entry(b, tgt, pos)
 
 
 @kernel("f8[::1](f8[:, :], f8[:, :, :], f8[:, :])")
@@ -306,9 +306,12 @@ def _assist_mean(b: FloatArray, tgt: FloatArray, pos: FloatArray) -> FloatArray:
     return out
 
 
-# Without the dispatcher's typing, for the hot path's own arrays (see entry_point).
-_step_belief_entry = entry_point(_step_belief)
-_assist_mean_entry = entry_point(_assist_mean)
+# The compiled calls of step_belief_unchecked, (posterior, finite), and of the "mean"
+# assist_unchecked, without the dispatcher's typing: for the hot path's own float64 arrays (see
+# entry_point). The controller, compiled itself, calls them directly: a Python frame between
+# costs as much as the dispatcher did.
+step_belief_entry = entry_point(_step_belief)
+assist_mean_entry = entry_point(_assist_mean)
 
 
 def blend(a_h: npt.ArrayLike, a_r: npt.ArrayLike, alpha: float) -> FloatArray:
