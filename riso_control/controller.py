@@ -692,13 +692,9 @@ class Controller:
         """Eq. 8 toward the belief-weighted targets, as a velocity [m/s] capped at the robot's
         top speed (and optionally at a multiple of the operator's current speed)."""
         cfg = self.config
-        if cfg.assist_mode == "mean":
-            # assist_unchecked's "mean", called without its Python frame (as the belief step).
-            displacement = intent.assist_mean_entry(self.belief, self._targets, grasp_pos)
-        else:
-            displacement = intent.assist_unchecked(
-                self.belief, self._targets, grasp_pos, cfg.assist_mode
-            )
+        displacement = intent.assist_unchecked(
+            self.belief, self._targets, grasp_pos, cfg.assist_mode
+        )
         cap = cfg.assist_max_speed_mps
         if cfg.assist_speed_match is not None:
             h: list[float] = a_h.tolist()

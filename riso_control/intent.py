@@ -291,7 +291,7 @@ def assist_unchecked(
         return best
     if mode != "mean":
         raise ValueError(f"unknown assistance mode {mode!r}")
-    return assist_mean_entry(b, tgt, pos)
+    return _assist_mean_entry(b, tgt, pos)
 
 
 @kernel("f8[::1](f8[:, :], f8[:, :, :], f8[:, :])")
@@ -306,12 +306,12 @@ def _assist_mean(b: FloatArray, tgt: FloatArray, pos: FloatArray) -> FloatArray:
     return out
 
 
-# The compiled calls of step_belief_unchecked, (posterior, finite), and of the "mean"
-# assist_unchecked, without the dispatcher's typing: for the hot path's own float64 arrays (see
-# entry_point). The controller, compiled itself, calls them directly: a Python frame between
-# costs as much as the dispatcher did.
+# The kernels' compiled calls without the dispatcher's typing, for the hot path's own float64
+# arrays (see entry_point). step_belief_entry returns (posterior, finite): the controller,
+# compiled itself, calls it directly, since a Python frame between costs as much as the
+# dispatcher did.
 step_belief_entry = entry_point(_step_belief)
-assist_mean_entry = entry_point(_assist_mean)
+_assist_mean_entry = entry_point(_assist_mean)
 
 
 def blend(a_h: npt.ArrayLike, a_r: npt.ArrayLike, alpha: float) -> FloatArray:
