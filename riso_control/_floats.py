@@ -1,8 +1,18 @@
-"""Float checks for the compiled per-tick code (compiled with it, see ``_native``)."""
+"""Float helpers for the compiled per-tick code (compiled with it, see ``_native``)."""
 
 from __future__ import annotations
 
 import math
+import struct
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+# Native layout: each float's own eight bytes, in order, with no padding (struct's "d").
+_PACK3 = struct.Struct("3d").pack
+_PACK7 = struct.Struct("7d").pack
 
 
 def finite(x: float) -> bool:
@@ -13,3 +23,19 @@ def finite(x: float) -> bool:
     primitives, which compile to the C library's checks.
     """
     return not (math.isinf(x) or math.isnan(x))
+
+
+def frozen3(x: float, y: float, z: float) -> FloatArray:
+    """``np.array((x, y, z))`` made read-only: the same float64 bits, shape (3,).
+
+    For a tick's records, which nobody writes into: numpy's constructor from a tuple first
+    discovers the tuple's type and shape, and a view of the packed bytes skips that (about 0.2 µs
+    of 0.4 µs on the 2-core machine).
+    """
+    return np.frombuffer(_PACK3(x, y, z))
+
+
+def joints7(values: list[float]) -> FloatArray:
+    """``np.array(values)`` for seven floats (a joint vector): the same float64 bits, shape (7,),
+    writable (a copy of the packed bytes; about 0.15 µs less than numpy's constructor)."""
+    return np.frombuffer(bytearray(_PACK7(*values)))

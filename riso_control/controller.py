@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native, intent, kinematics
-from riso_control._floats import finite
+from riso_control._floats import finite, frozen3
 from riso_control.input_mapping import OperatorCommand
 from riso_control.physics import HandParams, PadParams
 from riso_control.records import FingerAction, ObjectView, RobotCommand, RobotState
@@ -429,6 +429,11 @@ class Controller:
         self._in_grasp = False
         self._carrying = False
         self._grasp_hypothesis: tuple[int, int] | None = None
+        # The belief's most likely (object, grasp) and the belief array it was read from: the
+        # belief is replaced when it changes, never written in place, so the same array has the
+        # same answer (most ticks without input do not step it).
+        self._top_of: FloatArray | None = None
+        self._top: tuple[int, int] = (0, 0)
 
     # --- configuration -------------------------------------------------------------------------
     def set_mode(self, mode: Mode) -> None:
@@ -507,7 +512,7 @@ class Controller:
         if h_speed > cap_h:
             k = cap_h / h_speed
             hx, hy, hz, h_speed = hx * k, hy * k, hz * k, cap_h
-        a_h = np.array([hx, hy, hz])
+        a_h = frozen3(hx, hy, hz)
         active = cmd.active and not self.estop
         has_objects = self.belief.size > 0
         if active and has_objects:
@@ -584,10 +589,10 @@ class Controller:
         elif cmd.open and not self.estop:
             finger = "open"
         (vx, vy, vz), flags = env.limit_velocity_xyz(ax, ay, az, grasp_pos, force_up, dt)
-        v = np.array((vx, vy, vz))
+        v = frozen3(vx, vy, vz)
         if self.estop or not cmd.fresh or (not active and not (vx or vy or vz)):
             # Hold still: no drift from the orientation or posture terms while idle.
-            dq = np.zeros(7)
+            dq = _ZERO7
         else:
             # The twist [v; k·e], e the orientation error toward the goal, through the IK.
             dq = kinematics.dls_ik_toward(
@@ -646,8 +651,7 @@ class Controller:
         if self._in_grasp and touching and self._grasp_hypothesis is not None:
             o, g = self._grasp_hypothesis
         else:
-            # The belief is (object, grasp) flattened row by row.
-            o, g = divmod(int(self.belief.argmax()), _N_GRASPS)
+            o, g = self._most_likely()
         frames: list[list[float]] = grasp_pos.tolist()
         tx, ty, tz = self._target_rows[o * _N_GRASPS + g]
         fx, fy, fz = frames[g]
@@ -688,6 +692,15 @@ class Controller:
         # (a) finish the horizontal alignment, (b) hold it while the pressure changes.
         return "grasp", _cap(np.array([vx, vy, vz]), cfg.assist_max_speed_mps)
 
+    def _most_likely(self) -> tuple[int, int]:
+        """The belief's most likely (object index, grasp index)."""
+        belief = self.belief
+        if belief is not self._top_of:
+            self._top_of = belief
+            # The belief is (object, grasp) flattened row by row.
+            self._top = divmod(int(belief.argmax()), _N_GRASPS)
+        return self._top
+
     def _reach(self, grasp_pos: FloatArray, a_h: FloatArray) -> FloatArray:
         """Eq. 8 toward the belief-weighted targets, as a velocity [m/s] capped at the robot's
         top speed (and optionally at a multiple of the operator's current speed)."""
@@ -705,6 +718,8 @@ class Controller:
 
 _ZERO3: FloatArray = np.zeros(3)
 _ZERO3.flags.writeable = False
+_ZERO7: FloatArray = np.zeros(7)
+_ZERO7.flags.writeable = False
 
 
 def _nearest_sq_m2(target_rows: list[list[float]], frames: list[list[float]]) -> float:

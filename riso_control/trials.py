@@ -61,6 +61,11 @@ class TrialSegmenter:
         self.trials: list[TrialState] = []
         self._next_index = first_index
         self.current: TrialState | None = None
+        # The last record's inference and what it was read from: the controller replaces its
+        # belief when it changes and never writes into it, so the same belief array and object
+        # names give the same answer (most ticks without input do not step the belief).
+        self._inferred_of: tuple[object, object] = (None, None)
+        self._inferred: tuple[str, str] | None = None
 
     def update(self, record: TickRecord, events: Sequence[WorldEvent]) -> TrialChange:
         started: TrialState | None = None
@@ -74,7 +79,11 @@ class TrialSegmenter:
         if cur is None:
             return _NO_CHANGE
         if cur.inferred is None or cur.lifted_t_s is None:
-            cur.inferred = record.inferred()
+            of = self._inferred_of
+            if record.belief is not of[0] or record.objects is not of[1]:
+                self._inferred_of = (record.belief, record.objects)
+                self._inferred = record.inferred()
+            cur.inferred = self._inferred
         for ev in events:
             cur.events.append(f"{ev.t_s:.2f} {ev.kind} {ev.object} {ev.where}".strip())
             if ev.kind == "lifted" and cur.lifted_t_s is None:

@@ -314,7 +314,7 @@ class SimulatedOperator:
         #: The error (per axis, absolute) the operator saw when its current pause began; None
         #: outside a pause or before its first look.
         self._pause_ref_err: list[float] | None = None
-        self._seen_prev: tuple[float, FloatArray] | None = None
+        self._seen_prev: tuple[float, list[float]] | None = None
         self._seen_vel = [0.0, 0.0, 0.0]
         self._drift = [0.0, 0.0, 0.0]
         self._push_down_s = 0.0
@@ -339,7 +339,8 @@ class SimulatedOperator:
     def _seen_grasp_pos(self, station: Station, dt_s: float) -> FloatArray:
         """Grasp frame positions as the operator sees them: ``reaction_delay_s`` ago."""
         sim = self._sim(station)
-        self._history.append((sim.t_s, sim.grasp_positions.copy()))
+        # Uncopied: the simulator replaces its grasp positions each step, never writes into them.
+        self._history.append((sim.t_s, sim.grasp_positions))
         # Keep the newest view that is at least the reaction delay old (or the oldest there is).
         while (
             len(self._history) > 1 and self._history[1][0] <= sim.t_s - self.skill.reaction_delay_s
@@ -498,16 +499,18 @@ class SimulatedOperator:
 
     def _update_seen_velocity(self, frame_pos: FloatArray, t_s: float) -> None:
         """Smoothed velocity of the (delayed) frame the operator watches [m/s], base frame."""
+        # (Typed: .tolist() is Any to mypyc; the differences below are the array's, in floats.)
+        now: list[float] = frame_pos.tolist()
         prev = self._seen_prev
-        self._seen_prev = (t_s, frame_pos.copy())
+        self._seen_prev = (t_s, now)
         if prev is None or t_s <= prev[0]:
             return
         dt = t_s - prev[0]
         # A person judges motion over about a tenth of a second.
         k = min(1.0, dt / 0.1)
-        d: list[float] = (frame_pos - prev[1]).tolist()
+        before = prev[1]
         for i in range(3):
-            self._seen_vel[i] += k * (d[i] / dt - self._seen_vel[i])
+            self._seen_vel[i] += k * ((now[i] - before[i]) / dt - self._seen_vel[i])
 
     def _press(self, button: int) -> None:
         if self._button is None and self._gap_ticks <= 0:

@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native, kinematics, physics
-from riso_control._floats import finite
+from riso_control._floats import finite, joints7
 from riso_control.catalog import ObjectSpec
 from riso_control.records import ObjectStatus, ObjectView, RobotCommand, RobotState, WorldEvent
 from riso_control.scene import Placement, SceneGeometry
@@ -196,8 +196,10 @@ class Simulator:
         wrench[2] = self._contact_force_n - self._held_weight_n()
         return RobotState(
             t_s=self.t_s,
-            q_rad=self.q.copy(),
-            dq_radps=self.dq.copy(),
+            # Shared, not copied: step() replaces q and dq, never writes into them (as the pose
+            # and the Jacobian below).
+            q_rad=self.q,
+            dq_radps=self.dq,
             gripper_width_m=self.width_m,
             grip_force_n=self.grip_force_n if self._rigid_obj >= 0 else 0.0,
             pressure_psi=self.pressure_psi,
@@ -253,6 +255,8 @@ class Simulator:
 
     @property
     def grasp_positions(self) -> FloatArray:
+        """The grasp frames' positions now, shape (1 + pads, 3) [m]. A step replaces the array
+        and never writes into it, so a caller may keep it as this instant's view (read only)."""
         return self._grasp_pos
 
     # --- stepping ------------------------------------------------------------------------------
@@ -289,8 +293,9 @@ class Simulator:
             q_j = min(max(q[j] + dq_j * dt, _Q_MIN_RAD[j]), _Q_MAX_RAD[j])
             q_next[j] = q_j
             dq_now[j] = (q_j - q[j]) / dt
-        self.dq = np.array(dq_now)
-        self.q = np.array(q_next)
+        # New arrays every tick, never written in place: state() can hand them out uncopied.
+        self.dq = joints7(dq_now)
+        self.q = joints7(q_next)
         self.t_s += dt
         # Pads: first-order pressure response to the regulator.
         self.pressure_psi = physics.pressure_step(

@@ -361,7 +361,8 @@ def test_the_loop_state_reaches_the_viewers_process(served: Served) -> None:
 
     def move() -> None:
         sim = loop.station.backend.sim  # type: ignore[attr-defined]
-        sim.q[0] += 0.6
+        # A new array, as the simulator's own steps make: it never writes q in place.
+        sim.q = sim.q + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
     loop.call(move)
     deadline = time.monotonic() + 10.0
