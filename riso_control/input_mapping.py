@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native
+from riso_control._floats import frozen3
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -193,8 +194,8 @@ class InputMapping:
         ax = snap.axes
         lx, ly, ry = self._shape(ax[0]), self._shape(ax[1]), self._shape(ax[3])
         # Left stick forward (y = −1) moves +x; stick right (x = +1) moves −y (y points left).
-        velocity = np.array(
-            [-ly * self.max_speed_mps, -lx * self.max_speed_mps, -ry * self.vertical_speed_mps]
+        velocity = frozen3(
+            -ly * self.max_speed_mps, -lx * self.max_speed_mps, -ry * self.vertical_speed_mps
         )
         active = lx != 0.0 or ly != 0.0 or ry != 0.0
         b = snap.buttons
