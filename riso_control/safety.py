@@ -106,25 +106,18 @@ class SafetyEnvelope:
         hi_x, hi_y, hi_z, lo_x, lo_y, lo_z = _bounds(grasp_pos_m.tolist())
         m = self.box_margin_m
         (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi) = self.x_range_m, self.y_range_m, self.z_range_m
-        out = []
-        clipped = False
-        for v, lo, hi, p_hi, p_lo, lo_margin in (
-            (vx, x_lo, x_hi, hi_x, lo_x, m),
-            (vy, y_lo, y_hi, hi_y, lo_y, m),
-            (vz, z_lo, z_hi, hi_z, lo_z, 0.0),
-        ):
-            upper = max((hi - m - p_hi) / dt_s, 0.0)
-            lower = min((lo + lo_margin - p_lo) / dt_s, 0.0)
-            if v > upper or v < lower:
-                v = min(max(v, lower), upper)
-                clipped = True
-            out.append(v)
+        # Per axis, the step that keeps every frame in the box (written out: a loop over tuples
+        # of the nine bounds would box each float). The floor in z has no margin.
+        vx, clipped_x = _within(vx, (x_lo + m - lo_x) / dt_s, (x_hi - m - hi_x) / dt_s)
+        vy, clipped_y = _within(vy, (y_lo + m - lo_y) / dt_s, (y_hi - m - hi_y) / dt_s)
+        vz, clipped_z = _within(vz, (z_lo + 0.0 - lo_z) / dt_s, (z_hi - m - hi_z) / dt_s)
+        clipped = clipped_x or clipped_y or clipped_z
         # An unreadable force counts as too much: without a reading, do not push down.
         pushing = not finite(force_up_n) or force_up_n >= self.max_down_force_n
-        guard = pushing and out[2] < 0.0
+        guard = pushing and vz < 0.0
         if guard:
-            out[2] = 0.0
-        limited = (out[0], out[1], out[2])
+            vz = 0.0
+        limited = (vx, vy, vz)
         if not (capped or clipped or guard or nonfinite):
             # The usual case; the flags are immutable, so every such tick can share one.
             return limited, _NO_FLAGS
@@ -138,6 +131,16 @@ class SafetyEnvelope:
         lo, hi = self.pressure_range_psi
         # A non-finite request falls back to ambient: neither gripping nor blowing off.
         return min(max(pressure_psi, lo), hi) if finite(pressure_psi) else 0.0
+
+
+def _within(v: float, lower_mps: float, upper_mps: float) -> tuple[float, bool]:
+    """``v`` clipped to [min(lower, 0), max(upper, 0)] (zero speed always admitted), and
+    whether it was clipped."""
+    upper = max(upper_mps, 0.0)
+    lower = min(lower_mps, 0.0)
+    if v > upper or v < lower:
+        return min(max(v, lower), upper), True
+    return v, False
 
 
 def _bounds(points: list[list[float]]) -> tuple[float, float, float, float, float, float]:

@@ -29,13 +29,14 @@ from enum import Enum, auto
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native
 from riso_control import input_mapping as im
+from riso_control._floats import frozen3
 from riso_control.catalog import ObjectSpec
 from riso_control.input_mapping import GamepadSnapshot
 from riso_control.records import ObjectView
@@ -44,6 +45,9 @@ from riso_control.sim.world import Simulator
 from riso_control.station import Station
 
 FloatArray = npt.NDArray[np.float64]
+#: No stick deflection (read-only: the stick of a decision is replaced, never written into).
+_NO_PUSH: FloatArray = np.zeros(3)
+_NO_PUSH.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -441,20 +445,20 @@ class SimulatedOperator:
                 ref = self._pause_ref_err
                 if ref is None:
                     self._pause_ref_err = [abs(e) for e in err]
-                    return np.zeros(3)
+                    return _NO_PUSH
                 if not (
                     self._robot_moving(t_s) and any(abs(err[k]) > ref[k] + tol[k] for k in range(3))
                 ):
-                    return np.zeros(3)
+                    return _NO_PUSH
                 self._pause_end_t = t_s
             self._pause_ref_err = None
             large = [k for k in range(3) if abs(err[k]) > tol[k]]
             if not large:
-                return np.zeros(3)
+                return _NO_PUSH
             if self._robot_helping(error_m, t_s):
                 # The robot is taking it there: look again in a moment.
                 self._pause_end_t = t_s + s.reaction_delay_s
-                return np.zeros(3)
+                return _NO_PUSH
             large.sort(key=lambda k: -abs(err[k]))
             chosen = [large[0]] + [k for k in large[1:] if self.rng.random() < s.extra_axis_p]
             self._burst_axes = tuple(chosen)
@@ -495,7 +499,7 @@ class SimulatedOperator:
                 self._burst_axes = (max(rest, key=lambda k: abs(err[k])),)
             else:
                 self._burst_end_t = t_s
-        return np.array(out)
+        return frozen3(out[0], out[1], out[2])
 
     def _update_seen_velocity(self, frame_pos: FloatArray, t_s: float) -> None:
         """Smoothed velocity of the (delayed) frame the operator watches [m/s], base frame."""
@@ -711,7 +715,7 @@ class SimulatedOperator:
         dt = 1.0 / self.snapshot_hz
         t = sim.t_s
         pos = self._seen_grasp_pos(station, dt)
-        stick = np.zeros(3)
+        stick = _NO_PUSH
         frame_pos = pos[self._frame]
         self._update_seen_velocity(frame_pos, t)
         phase = self.phase
@@ -840,7 +844,9 @@ class SimulatedOperator:
             stick = stick + np.array(self._drift)
         buttons = self._buttons(dt)
         # Base-frame stick → gamepad axes: left stick forward = +x, right = −y; right up = +z.
-        axes = (float(-stick[1]), float(-stick[0]), 0.0, float(-stick[2]))
+        # (Typed: .tolist() is Any to mypyc.)
+        sx, sy, sz = cast(list[float], stick.tolist())
+        axes = (-sy, -sx, 0.0, -sz)
         return GamepadSnapshot(axes, buttons)
 
     def _blocked(self, station: Station, t: float) -> None:

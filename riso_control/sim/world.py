@@ -162,6 +162,8 @@ class Simulator:
         self._contact_force_n = 0.0
         # How far the actual hand sits above its reference in z [m] (the arm's compliance).
         self._lift_m = 0.0
+        # What the placed hand (_tcp, _grasp_pos) was made from: the reference pose and the lift.
+        self._placed_from: tuple[FloatArray | None, float] = (None, 0.0)
         # Per grasp frame, plain floats (three numbers per step: cheaper than numpy's calls).
         self._prev_grasp_z = [0.0] * (1 + config.pads.count)
         self._vz_prev = [0.0] * (1 + config.pads.count)
@@ -332,6 +334,12 @@ class Simulator:
     def _place_hand(self) -> None:
         """The actual hand: the reference pose raised by the compliance's lift."""
         lift = self._lift_m
+        placed_ref, placed_lift = self._placed_from
+        if placed_ref is self._ref_tcp and lift == placed_lift:
+            # The same reference (it is replaced when it moves, with its grasp frames, never
+            # written into) and the same lift: the hand is where it was placed.
+            return
+        self._placed_from = (self._ref_tcp, lift)
         if lift == 0.0:
             self._tcp = self._ref_tcp
             self._grasp_pos = self._ref_grasp_pos
