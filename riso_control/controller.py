@@ -690,7 +690,7 @@ class Controller:
         else:
             vz = k * dz
         # (a) finish the horizontal alignment, (b) hold it while the pressure changes.
-        return "grasp", _cap(np.array([vx, vy, vz]), cfg.assist_max_speed_mps)
+        return "grasp", _capped(vx, vy, vz, cfg.assist_max_speed_mps)
 
     def _most_likely(self) -> tuple[int, int]:
         """The belief's most likely (object index, grasp index)."""
@@ -713,7 +713,10 @@ class Controller:
             h: list[float] = a_h.tolist()
             hx, hy, hz = h
             cap = min(cap, cfg.assist_speed_match * math.sqrt(hx * hx + hy * hy + hz * hz))
-        return _cap(cfg.assist_gain_per_s * displacement, cap)
+        # (Typed: .tolist() is Any to mypyc.) The gain times each component, as on the array.
+        d: list[float] = displacement.tolist()
+        gain = cfg.assist_gain_per_s
+        return _capped(gain * d[0], gain * d[1], gain * d[2], cap)
 
 
 _ZERO3: FloatArray = np.zeros(3)
@@ -739,15 +742,16 @@ def _nearest_sq_m2(target_rows: list[list[float]], frames: list[list[float]]) ->
     return best
 
 
-def _cap(v: FloatArray, cap_mps: float) -> FloatArray:
+def _capped(x: float, y: float, z: float, cap_mps: float) -> FloatArray:
+    """The velocity (x, y, z) [m/s], scaled down to ``cap_mps`` when faster, as a read-only
+    array (a record's a_R)."""
     # In plain floats, not np.dot: BLAS picks its kernel by CPU, and the kernels round
     # differently (with or without FMA), so a study would not replay bit for bit elsewhere.
-    xyz: list[float] = v.tolist()
-    x, y, z = xyz
     speed = math.sqrt(x * x + y * y + z * z)
     if speed > cap_mps:
-        return v * (cap_mps / speed)
-    return v
+        k = cap_mps / speed
+        return frozen3(x * k, y * k, z * k)
+    return frozen3(x, y, z)
 
 
 def _replace(config: ControllerConfig, **changes: object) -> ControllerConfig:
