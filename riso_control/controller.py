@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from riso_control import _native, intent, kinematics
-from riso_control._floats import finite, frozen3
+from riso_control._floats import ZERO3, ZERO7, finite, frozen3
 from riso_control.input_mapping import OperatorCommand
 from riso_control.physics import HandParams, PadParams
 from riso_control.records import FingerAction, ObjectView, RobotCommand, RobotState
@@ -536,7 +536,7 @@ class Controller:
         holding = state.grasped or self.pressure_setpoint_psi < cfg.grip_threshold_psi
         force_up = float(state.wrench_ext[2])
         phase: AssistPhase = "off"
-        a_r = _ZERO3
+        a_r = ZERO3
         gate_open = True
         if cfg.mode == "shared" and has_objects:
             if cfg.alpha_gating:
@@ -592,7 +592,7 @@ class Controller:
         v = frozen3(vx, vy, vz)
         if self.estop or not cmd.fresh or (not active and not (vx or vy or vz)):
             # Hold still: no drift from the orientation or posture terms while idle.
-            dq = _ZERO7
+            dq = ZERO7
         else:
             # The twist [v; k·e], e the orientation error toward the goal, through the IK.
             dq = kinematics.dls_ik_toward(
@@ -641,12 +641,12 @@ class Controller:
         if not cfg.grasp_assist:
             # Conservative: reach until a grasp is engaged, then nothing.
             if holding and not cfg.assist_while_holding:
-                return "off", _ZERO3
+                return "off", ZERO3
             return "reach", self._reach(grasp_pos, a_h)
         if self._carrying and not holding:
             self._carrying = False  # released: reaching starts again
         if self._carrying:
-            return "carry", _ZERO3
+            return "carry", ZERO3
         touching = holding or force_up_n >= cfg.grasp_contact_latch_n
         if self._in_grasp and touching and self._grasp_hypothesis is not None:
             o, g = self._grasp_hypothesis
@@ -664,19 +664,19 @@ class Controller:
         if not self._in_grasp:
             if holding and not cfg.assist_while_holding:
                 # A grasp engaged away from the inferred target: the operator drives alone.
-                return "off", _ZERO3
+                return "off", ZERO3
             r2 = cfg.grasp_phase_radius_m**2
             if _nearest_sq_m2(self._target_rows, frames) <= r2:
                 # The authors' code gives no assistance within 5 cm of an object: the reach
                 # toward the belief must not fight a contact the operator is making.
-                return "near", _ZERO3
+                return "near", ZERO3
             return "reach", self._reach(grasp_pos, a_h)
         if holding and a_h[2] > 0.0 and not cfg.assist_while_holding:
             # Lift-off: the operator raises what the grasp holds; they carry it alone.
             self._carrying = True
             self._in_grasp = False
             self._grasp_hypothesis = None
-            return "carry", _ZERO3
+            return "carry", ZERO3
         k = cfg.align_gain_per_s
         vx, vy = k * dx, k * dy
         if GRASP_KINDS[g] == "soft":
@@ -717,12 +717,6 @@ class Controller:
         d: list[float] = displacement.tolist()
         gain = cfg.assist_gain_per_s
         return _capped(gain * d[0], gain * d[1], gain * d[2], cap)
-
-
-_ZERO3: FloatArray = np.zeros(3)
-_ZERO3.flags.writeable = False
-_ZERO7: FloatArray = np.zeros(7)
-_ZERO7.flags.writeable = False
 
 
 def _nearest_sq_m2(target_rows: list[list[float]], frames: list[list[float]]) -> float:

@@ -36,7 +36,7 @@ import numpy.typing as npt
 
 from riso_control import _native
 from riso_control import input_mapping as im
-from riso_control._floats import frozen3
+from riso_control._floats import ZERO3, frozen3
 from riso_control.catalog import ObjectSpec
 from riso_control.input_mapping import GamepadSnapshot
 from riso_control.records import ObjectView
@@ -45,9 +45,6 @@ from riso_control.sim.world import Simulator
 from riso_control.station import Station
 
 FloatArray = npt.NDArray[np.float64]
-#: No stick deflection (read-only: the stick of a decision is replaced, never written into).
-_NO_PUSH: FloatArray = np.zeros(3)
-_NO_PUSH.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -445,20 +442,20 @@ class SimulatedOperator:
                 ref = self._pause_ref_err
                 if ref is None:
                     self._pause_ref_err = [abs(e) for e in err]
-                    return _NO_PUSH
+                    return ZERO3
                 if not (
                     self._robot_moving(t_s) and any(abs(err[k]) > ref[k] + tol[k] for k in range(3))
                 ):
-                    return _NO_PUSH
+                    return ZERO3
                 self._pause_end_t = t_s
             self._pause_ref_err = None
             large = [k for k in range(3) if abs(err[k]) > tol[k]]
             if not large:
-                return _NO_PUSH
+                return ZERO3
             if self._robot_helping(error_m, t_s):
                 # The robot is taking it there: look again in a moment.
                 self._pause_end_t = t_s + s.reaction_delay_s
-                return _NO_PUSH
+                return ZERO3
             large.sort(key=lambda k: -abs(err[k]))
             chosen = [large[0]] + [k for k in large[1:] if self.rng.random() < s.extra_axis_p]
             self._burst_axes = tuple(chosen)
@@ -715,7 +712,7 @@ class SimulatedOperator:
         dt = 1.0 / self.snapshot_hz
         t = sim.t_s
         pos = self._seen_grasp_pos(station, dt)
-        stick = _NO_PUSH
+        stick = ZERO3  # the stick of a decision is replaced, never written into
         frame_pos = pos[self._frame]
         self._update_seen_velocity(frame_pos, t)
         phase = self.phase
